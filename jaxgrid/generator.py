@@ -1,0 +1,295 @@
+"""Layout generation for 1-4 rooms on 11x11 (SPEC Part B 1.5 with the Part A1 fixes).
+
+One jittable function draws walls and doors, the goal, the agent, the keys for locked
+doors (placed so every room is reachable, hidden in a same-colour box with some
+probability), the random objects per room, optional locked decoy doors, and the
+subtask. Placements are uniform over the allowed cells. A drawn layout is rejected
+(and redrawn inside a `while_loop`) when some room's free cells are not connected or
+an object cannot be reached: that keeps every scene solvable while staying uniform
+over the solvable ones. Rejections are rare (a few per cent), so the loop costs little;
+training does not call this per step anyway (see `wrappers.LayoutPool`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxgrid.constants import (
+    BASE_OBJECT_COUNTS,
+    BOX,
+    DOOR,
+    DOOR_CANDIDATES,
+    DOOR_CLOSED,
+    DOOR_LOCKED,
+    DOOR_OPEN,
+    DOOR_ROOMS,
+    EMPTY,
+    GOAL,
+    GREEN,
+    GREY,
+    GRID_SIZE,
+    KEY,
+    MAX_DOORS,
+    MAX_ROOMS,
+    NUM_COLOURS,
+    NUM_POOL,
+    POOL_TYPES,
+    ROOM_MAPS,
+    WALL,
+)
+from jaxgrid.missions import KIND_NAMES, KIND_TARGET_TYPES, MISSION_LOOKUP, GOTO_GOAL
+from jaxgrid.params import EnvParams
+from jaxgrid.state import MAX_LISTED, EnvState
+
+MAX_TRIES = 64  # rejection-sampling cap; the acceptance rate is ~97%, so this is never reached in practice
+N_CELLS = GRID_SIZE * GRID_SIZE
+MAX_RANDOM_OBJECTS = 4
+KEY_SLOTS = 2 * MAX_DOORS  # a door key (or its box) and the hidden key, per door
+GOAL_SLOT = KEY_SLOTS
+RANDOM_SLOT = KEY_SLOTS + 1
+assert RANDOM_SLOT + MAX_RANDOM_OBJECTS <= MAX_LISTED
+
+
+def _tables():
+    """Per-room-count geometry as padded arrays, indexed by n_rooms - 1."""
+    room_map = np.stack([ROOM_MAPS[n] for n in (1, 2, 3, 4)])
+    n_doors = np.array([len(DOOR_ROOMS[n]) for n in (1, 2, 3, 4)], np.int32)
+    cand = np.zeros((4, MAX_DOORS, 9, 2), np.int32)
+    n_cand = np.ones((4, MAX_DOORS), np.int32)
+    door_rooms = np.full((4, MAX_DOORS, 2), -1, np.int32)
+    key_room = np.full((4, MAX_ROOMS, MAX_DOORS), -1, np.int32)
+    base_counts = np.zeros((4, MAX_ROOMS), np.int32)
+    for n in (1, 2, 3, 4):
+        base_counts[n - 1, :n] = BASE_OBJECT_COUNTS[n]
+        pairs = DOOR_ROOMS[n]
+        for d, cells in enumerate(DOOR_CANDIDATES[n]):
+            cand[n - 1, d, : len(cells)] = cells
+            n_cand[n - 1, d] = len(cells)
+            door_rooms[n - 1, d] = pairs[d]
+        for agent in range(n):
+            near = {r for pair in pairs if agent in pair for r in pair}  # rooms one door away (and itself)
+            for d, (a, b) in enumerate(pairs):
+                if agent in (a, b):
+                    key_room[n - 1, agent, d] = agent  # a door of the agent's room: key at hand
+                elif n == 4:
+                    key_room[n - 1, agent, d] = a if a in near else b  # far door: key next door
+                # 3 rooms: the far door never needs a key
+    return room_map, n_doors, cand, n_cand, door_rooms, key_room, base_counts
+
+
+ROOM_MAP_T, N_DOORS_T, DOOR_CAND_T, N_CAND_T, DOOR_ROOMS_T, KEY_ROOM_T, BASE_COUNTS_T = _tables()
+POOL_TYPE_T = np.repeat(np.array(POOL_TYPES, np.int32), NUM_COLOURS)  # pool index p = type_slot * 6 + colour
+POOL_COLOUR_T = np.tile(np.arange(NUM_COLOURS, dtype=np.int32), len(POOL_TYPES))
+WALL_CELL = np.array([WALL, GREY, 0], np.uint8)
+EMPTY_CELL = np.array([EMPTY, 0, 0], np.uint8)
+
+
+def _neighbours_any(mask: jax.Array) -> jax.Array:
+    """Cells with at least one 4-neighbour in `mask` (outside the grid counts as False)."""
+    p = jnp.pad(mask, 1)
+    return p[:-2, 1:-1] | p[2:, 1:-1] | p[1:-1, :-2] | p[1:-1, 2:]
+
+
+def _pick_cell(key: jax.Array, mask: jax.Array):
+    """A uniform cell of `mask` as (x, y), and whether the mask had any cell."""
+    flat = jax.random.categorical(key, jnp.where(mask.reshape(-1), 0.0, -jnp.inf))
+    return jnp.stack([flat // GRID_SIZE, flat % GRID_SIZE]).astype(jnp.int32), mask.any()
+
+
+def _put(grid, pos, cell, when):
+    old = grid[pos[0], pos[1]]
+    return grid.at[pos[0], pos[1]].set(jnp.where(when, cell, old))
+
+
+def _rooms_connected(grid: jax.Array, n_rooms: jax.Array) -> jax.Array:
+    """Each room's free cells form one 4-connected region and every object touches one.
+
+    Min-label propagation over free cells (doors and objects block), so the number of
+    labels that remain their own minimum is the number of free regions.
+    """
+    free = grid[..., 0] == EMPTY
+    ids = jnp.arange(N_CELLS, dtype=jnp.int32).reshape(GRID_SIZE, GRID_SIZE)
+    big = jnp.int32(N_CELLS)
+    labels = jnp.where(free, ids, big)
+
+    def sweep(labels):
+        p = jnp.pad(labels, 1, constant_values=N_CELLS)
+        best = jnp.minimum(jnp.minimum(p[:-2, 1:-1], p[2:, 1:-1]), jnp.minimum(p[1:-1, :-2], p[1:-1, 2:]))
+        return jnp.where(free, jnp.minimum(labels, best), big)
+
+    def cond(carry):
+        return carry[1]
+
+    def body(carry):
+        labels, _ = carry
+        new = sweep(labels)
+        return new, jnp.any(new != labels)
+
+    labels, _ = jax.lax.while_loop(cond, body, (labels, jnp.bool_(True)))
+    regions = jnp.sum(free & (labels == ids))
+    objects = (grid[..., 0] > EMPTY) & (grid[..., 0] != WALL)
+    stranded = objects & ~_neighbours_any(free)
+    return (regions == n_rooms) & ~stranded.any()
+
+
+def _sample_layout(key: jax.Array, params: EnvParams):
+    """One candidate layout and whether it is acceptable."""
+    keys = iter(jax.random.split(key, 40))
+    room_counts = jnp.array(params.room_counts, jnp.int32)
+    n_rooms = room_counts[jax.random.randint(next(keys), (), 0, len(params.room_counts))]
+    t = n_rooms - 1
+    room_map = jnp.asarray(ROOM_MAP_T)[t]
+    n_doors = jnp.asarray(N_DOORS_T)[t]
+    grid = jnp.where((room_map < 0)[..., None], WALL_CELL, EMPTY_CELL)
+    ok = jnp.bool_(True)
+
+    # --- Between-room doors: distinct colours, lock state by parameter. ---
+    colours = jax.random.permutation(next(keys), NUM_COLOURS).astype(jnp.int32)
+    door_valid = jnp.arange(MAX_DOORS) < n_doors
+    slot = jax.random.randint(next(keys), (MAX_DOORS,), 0, jnp.asarray(N_CAND_T)[t])
+    door_pos = jnp.asarray(DOOR_CAND_T)[t, jnp.arange(MAX_DOORS), slot]
+    if params.all_doors_open:
+        locked = jnp.zeros(MAX_DOORS, bool)
+        is_open = jax.random.bernoulli(next(keys), params.p_open, (MAX_DOORS,))
+    else:
+        locked = jax.random.bernoulli(next(keys), params.p_locked, (MAX_DOORS,)) & door_valid
+        is_open = jnp.zeros(MAX_DOORS, bool)
+    key_in_box = jax.random.bernoulli(next(keys), params.p_key_in_box, (MAX_DOORS,))
+    door_state = jnp.where(locked, DOOR_LOCKED, jnp.where(is_open, DOOR_OPEN, DOOR_CLOSED))
+    for d in range(MAX_DOORS):
+        cell = jnp.stack([DOOR, colours[d], door_state[d]]).astype(jnp.uint8)
+        grid = _put(grid, door_pos[d], cell, door_valid[d])
+    near_door = _neighbours_any(grid[..., 0] == DOOR)
+
+    def free_cells():
+        return grid[..., 0] == EMPTY
+
+    # --- Goal: anywhere free, not next to a door. ---
+    goal_pos, has = _pick_cell(next(keys), free_cells() & ~near_door)
+    ok &= has
+    grid = _put(grid, goal_pos, jnp.array([GOAL, GREEN, 0], jnp.uint8), True)
+    goal_room = room_map[goal_pos[0], goal_pos[1]]
+
+    # --- Agent: anywhere free, random direction (no door rule, as MiniGrid's place_agent). ---
+    agent_pos, has = _pick_cell(next(keys), free_cells())
+    ok &= has
+    agent_dir = jax.random.randint(next(keys), (), 0, 4)
+    agent_room = room_map[agent_pos[0], agent_pos[1]]
+    agent_cell = jnp.zeros((GRID_SIZE, GRID_SIZE), bool).at[agent_pos[0], agent_pos[1]].set(True)
+
+    def placeable(room):
+        return free_cells() & ~near_door & ~agent_cell & (room_map == room)
+
+    # --- Keys for locked doors, highest door index first (the original's order). ---
+    box_contents = jnp.zeros((GRID_SIZE, GRID_SIZE), jnp.uint8)
+    listed = jnp.zeros((MAX_LISTED, 2), jnp.uint8)
+    listed_hidden = jnp.zeros(MAX_LISTED, bool)
+    keys_in_room = jnp.zeros(MAX_ROOMS, jnp.int32)
+    for i, d in enumerate(reversed(range(MAX_DOORS))):
+        room = jnp.asarray(KEY_ROOM_T)[t, jnp.maximum(agent_room, 0), d]
+        need = locked[d] & (room >= 0)
+        pos, has = _pick_cell(next(keys), placeable(room))
+        ok &= has | ~need
+        colour = colours[d]
+        boxed = key_in_box[d]
+        cell = jnp.stack([jnp.where(boxed, BOX, KEY), colour, 0]).astype(jnp.uint8)
+        grid = _put(grid, pos, cell, need)
+        box_contents = box_contents.at[pos[0], pos[1]].set(
+            jnp.where(need & boxed, KEY, box_contents[pos[0], pos[1]]).astype(jnp.uint8)
+        )
+        listed = listed.at[2 * i].set(jnp.where(need, cell[:2], 0))
+        listed = listed.at[2 * i + 1].set(jnp.where(need & boxed, jnp.stack([KEY, colour]).astype(jnp.uint8), 0))
+        listed_hidden = listed_hidden.at[2 * i + 1].set(True)
+        keys_in_room = keys_in_room.at[jnp.maximum(room, 0)].add(need.astype(jnp.int32))
+    listed = listed.at[GOAL_SLOT].set(jnp.array([GOAL, GREEN], jnp.uint8))
+
+    # --- Random objects: unique (type, colour) from the pool, room by room. ---
+    rooms = jnp.arange(MAX_ROOMS)
+    counts = jnp.asarray(BASE_COUNTS_T)[t] - (rooms == goal_room) - keys_in_room
+    counts = jnp.where(rooms < n_rooms, jnp.maximum(counts, 0), 0)  # fixes the original's shared counter
+    cum = jnp.cumsum(counts)
+    locked_colour = jnp.zeros(NUM_COLOURS, bool).at[colours[:MAX_DOORS]].max(locked)
+    boxed_colour = jnp.zeros(NUM_COLOURS, bool).at[colours[:MAX_DOORS]].max(locked & key_in_box)
+    pool_colour = jnp.asarray(POOL_COLOUR_T)
+    removed = ((jnp.asarray(POOL_TYPE_T) == KEY) & locked_colour[pool_colour]) | (
+        (jnp.asarray(POOL_TYPE_T) == BOX) & boxed_colour[pool_colour]
+    )
+    scores = jax.random.gumbel(next(keys), (NUM_POOL,)) + jnp.where(removed, -jnp.inf, 0.0)
+    _, drawn = jax.lax.top_k(scores, MAX_RANDOM_OBJECTS)
+    for s in range(MAX_RANDOM_OBJECTS):
+        active = s < cum[-1]
+        room = jnp.sum(cum <= s)
+        pos, has = _pick_cell(next(keys), placeable(room))
+        ok &= has | ~active
+        cell = jnp.stack([jnp.asarray(POOL_TYPE_T)[drawn[s]], jnp.asarray(POOL_COLOUR_T)[drawn[s]], 0]).astype(
+            jnp.uint8
+        )
+        grid = _put(grid, pos, cell, active)
+        listed = listed.at[RANDOM_SLOT + s].set(jnp.where(active, cell[:2], 0))
+
+    # --- Locked decoy doors inside rooms, in colours no between-room door uses. ---
+    if params.decoy_doors:
+        n_decoys = jnp.minimum(n_rooms, NUM_COLOURS - n_doors)
+        room_order = jnp.argsort(-(jax.random.uniform(next(keys), (MAX_ROOMS,)) + (rooms < n_rooms)))
+        for j in range(MAX_ROOMS):
+            active = j < n_decoys
+            pos, has = _pick_cell(next(keys), placeable(room_order[j]))
+            ok &= has | ~active
+            colour = colours[jnp.minimum(n_doors + j, NUM_COLOURS - 1)]
+            grid = _put(grid, pos, jnp.stack([DOOR, colour, DOOR_LOCKED]).astype(jnp.uint8), active)
+
+    # --- Subtask: a uniform kind, then a uniform eligible target of that kind. ---
+    kind_ids = jnp.array([KIND_NAMES.index(s) for s in params.subtasks], jnp.int32)
+    kind = kind_ids[jax.random.randint(next(keys), (), 0, len(kind_ids))]
+    cand_type = jnp.concatenate([jnp.full(MAX_DOORS, DOOR, jnp.int32), listed[:, 0].astype(jnp.int32)])
+    cand_colour = jnp.concatenate([colours[:MAX_DOORS], listed[:, 1].astype(jnp.int32)])
+    present = jnp.concatenate([door_valid, (listed[:, 0] > 0) & ~listed_hidden])
+    unlocked = jnp.concatenate([~locked, jnp.ones(MAX_LISTED, bool)])
+    eligible_by_kind = []
+    for k in range(3):
+        allowed = jnp.isin(cand_type, jnp.array(KIND_TARGET_TYPES[k]))
+        eligible_by_kind.append(present & allowed & (unlocked | (k != 1)))  # no keyless toggle of locked doors
+    eligible = jnp.stack(eligible_by_kind + [jnp.zeros_like(present)])[kind]
+    target = jax.random.categorical(next(keys), jnp.where(eligible, 0.0, -jnp.inf))
+    lookup = jnp.asarray(MISSION_LOOKUP)
+    mission = jnp.where(
+        kind == GOTO_GOAL, lookup[GOTO_GOAL, GOAL, 0], lookup[kind, cand_type[target], cand_colour[target]]
+    )
+    ok &= (kind == GOTO_GOAL) | eligible.any()
+    ok &= _rooms_connected(grid, n_rooms)
+
+    state = EnvState(
+        grid=grid,
+        box_contents=box_contents,
+        agent_pos=agent_pos,
+        agent_dir=agent_dir.astype(jnp.int32),
+        carrying=jnp.zeros(3, jnp.uint8),
+        step_count=jnp.int32(0),
+        mission_id=mission.astype(jnp.int32),
+        toggled_target=jnp.bool_(False),
+        n_rooms=n_rooms.astype(jnp.int32),
+        door_pos=jnp.where(door_valid[:, None], door_pos, 0).astype(jnp.int32),
+        listed=listed,
+    )
+    return state, ok
+
+
+def generate(key: jax.Array, params: EnvParams) -> EnvState:
+    """A fresh solvable layout (jittable; vmap it for many)."""
+    key, sub = jax.random.split(key)
+    state, ok = _sample_layout(sub, params)
+
+    def cond(carry):
+        _, _, ok, tries = carry
+        return ~ok & (tries < MAX_TRIES)
+
+    def body(carry):
+        key, _, _, tries = carry
+        key, sub = jax.random.split(key)
+        state, ok = _sample_layout(sub, params)
+        return key, state, ok, tries + 1
+
+    _, state, _, _ = jax.lax.while_loop(cond, body, (key, state, ok, jnp.int32(1)))
+    return state

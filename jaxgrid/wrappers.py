@@ -1,0 +1,136 @@
+"""Auto-reset from a pool of pre-generated layouts, and 4-frame stacking.
+
+Why a pool: a fresh layout costs ~250 us (about 100 env steps), and under `vmap` a
+reset inside `where` would be computed for every env on every step. Instead a pool of
+P layouts (with their first observations) is generated up front; a finished env copies
+a random pool row, which costs one row gather. `refresh_pool` regenerates a slice of
+the pool (call it between rollouts) so that training keeps seeing new layouts.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from jaxgrid.env import reset, step
+from jaxgrid.params import EnvParams
+from jaxgrid.state import EnvState, Observation
+
+N_FRAMES = 4
+
+
+@struct.dataclass
+class LayoutPool:
+    states: EnvState  # leading axis = pool size
+    obs: Observation
+    cursor: jax.Array  # next row that `refresh_pool` overwrites
+
+
+def make_pool(key: jax.Array, params: EnvParams, size: int) -> LayoutPool:
+    states, obs = jax.vmap(reset, in_axes=(0, None))(jax.random.split(key, size), params)
+    return LayoutPool(states=states, obs=obs, cursor=jnp.int32(0))
+
+
+def refresh_pool(key: jax.Array, pool: LayoutPool, params: EnvParams, count: int) -> LayoutPool:
+    """Regenerate `count` consecutive rows (cyclically) starting at the cursor."""
+    size = pool.states.step_count.shape[0]
+    if not 0 < count <= size:
+        raise ValueError(f"refresh count must be in 1..{size} (the pool size), got {count}")
+    states, obs = jax.vmap(reset, in_axes=(0, None))(jax.random.split(key, count), params)
+    rows = (pool.cursor + jnp.arange(count)) % size
+    put = lambda old, new: old.at[rows].set(new)  # noqa: E731
+    return LayoutPool(
+        states=jax.tree.map(put, pool.states, states),
+        obs=jax.tree.map(put, pool.obs, obs),
+        cursor=(pool.cursor + count) % size,
+    )
+
+
+def reset_from_pool(key: jax.Array, pool: LayoutPool) -> tuple[EnvState, Observation]:
+    row = jax.random.randint(key, (), 0, pool.states.step_count.shape[0])
+    take = lambda x: x[row]  # noqa: E731
+    return jax.tree.map(take, pool.states), jax.tree.map(take, pool.obs)
+
+
+def auto_reset_step(key: jax.Array, state: EnvState, action, params: EnvParams, pool: LayoutPool):
+    """`step`, and if the episode ended, continue from a pool layout.
+
+    The returned obs is the next episode's first obs where an episode ended; the last
+    obs of the finished episode is in `info["final_obs"]` (for truncation bootstrapping).
+    """
+    next_state, obs, reward, terminated, truncated, info = step(key, state, action, params)
+    fresh_state, fresh_obs = reset_from_pool(key, pool)
+    ended = terminated | truncated
+    pick = lambda new, old: jnp.where(ended, new, old)  # noqa: E731
+    info = dict(info, final_obs=obs)
+    return (
+        jax.tree.map(pick, fresh_state, next_state),
+        jax.tree.map(pick, fresh_obs, obs),
+        reward,
+        terminated,
+        truncated,
+        info,
+    )
+
+
+# --- Frame stacking ----------------------------------------------------------------
+
+
+@struct.dataclass
+class StackedObservation:
+    """image (4, 7, 7, 3) uint8 oldest first; direction (4, 4) uint8 one-hot rows, zero rows
+    before the episode start; mission (32,) and mission_id () of the current frame."""
+
+    image: jax.Array
+    direction: jax.Array
+    mission: jax.Array
+    mission_id: jax.Array
+
+
+def _frame_direction(direction: jax.Array) -> jax.Array:
+    return jax.nn.one_hot(direction, 4, dtype=jnp.uint8)
+
+
+def stack_first(obs: Observation) -> StackedObservation:
+    """The stack at an episode's first step: three zero frames, then `obs`."""
+    image = jnp.zeros((N_FRAMES,) + obs.image.shape, obs.image.dtype).at[-1].set(obs.image)
+    direction = jnp.zeros((N_FRAMES, 4), jnp.uint8).at[-1].set(_frame_direction(obs.direction))
+    return StackedObservation(image=image, direction=direction, mission=obs.mission, mission_id=obs.mission_id)
+
+
+def stack_push(stacked: StackedObservation, obs: Observation, restart=False) -> StackedObservation:
+    """Shift `obs` in as the newest frame; where `restart`, the older frames become zeros."""
+    keep = jnp.logical_not(restart)
+    image = jnp.concatenate([jnp.where(keep, stacked.image[1:], jnp.uint8(0)), obs.image[None]])
+    direction = jnp.concatenate(
+        [jnp.where(keep, stacked.direction[1:], jnp.uint8(0)), _frame_direction(obs.direction)[None]]
+    )
+    return StackedObservation(image=image, direction=direction, mission=obs.mission, mission_id=obs.mission_id)
+
+
+# --- The training env: auto-reset from a pool + frame stack --------------------------
+
+
+@struct.dataclass
+class TrainState:
+    env: EnvState
+    obs: StackedObservation
+
+
+def train_reset(key: jax.Array, pool: LayoutPool) -> TrainState:
+    state, obs = reset_from_pool(key, pool)
+    return TrainState(env=state, obs=stack_first(obs))
+
+
+def train_step(key: jax.Array, state: TrainState, action, params: EnvParams, pool: LayoutPool):
+    """One auto-resetting, frame-stacked step: (state, stacked obs, reward, terminated, truncated, info).
+
+    `info["final_obs"]` is the finished episode's last *stacked* obs where an episode ended.
+    """
+    env, obs, reward, terminated, truncated, info = auto_reset_step(key, state.env, action, params, pool)
+    ended = terminated | truncated
+    final = stack_push(state.obs, info["final_obs"])
+    stacked = stack_push(state.obs, obs, restart=ended)
+    info = dict(info, final_obs=final)
+    return TrainState(env=env, obs=stacked), stacked, reward, terminated, truncated, info
