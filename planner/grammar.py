@@ -18,13 +18,13 @@ import re
 from jaxgrid.missions import MISSION_TO_ID
 from jaxgrid.scene import Scene
 
-from planner.abstract import world_of
+from planner.abstract import Reason, apply, initial_state, world_of
 from planner.symbolic import candidate_steps
 
 GRAMMAR_VERSION = "g1"
-STEP_SETS = ("useful", "present")
+STEP_SETS = ("present", "useful", "valid")
 _LITERAL = re.compile(r'"(?:[a-z ]+|\\n|\d+\. )"')
-_RULE = re.compile(r"^([a-z][a-z-]*) ::= (.+)$")
+_RULE = re.compile(r"^([a-z][a-z0-9-]*) ::= (.+)$")
 
 
 class GrammarError(ValueError):
@@ -58,25 +58,85 @@ def _alternatives(strings) -> str:
 
 
 def plan_grammar(scene: Scene, max_steps: int = 10, steps: str = "useful") -> str:
-    """GBNF text for plans of at most `max_steps` lines ending with the scene's mission."""
+    """GBNF text for plans of at most `max_steps` lines ending with the scene's mission.
+
+    steps "present" / "useful": any line but the last holds one of `allowed_steps`.
+    steps "valid": the grammar follows the abstract world itself (see `_world_grammar`).
+    """
     if not 1 <= max_steps <= 20:
         raise ValueError(f"max_steps must be in 1..20, got {max_steps}")
     if scene.mission not in MISSION_TO_ID:
         raise ValueError(f"unknown mission {scene.mission!r}")
-    options = allowed_steps(scene, steps)
+    if steps == "valid":
+        text = _world_grammar(scene, max_steps)
+    else:
+        text = _list_grammar(scene, max_steps, allowed_steps(scene, steps))
+    check_grammar(text)
+    return text
+
+
+def _list_grammar(scene: Scene, max_steps: int, options: tuple[str, ...]) -> str:
     lines = []
-    if options:
-        body = "mission"
-        for n in range(max_steps, 1, -1):  # innermost first: line n must be the mission
-            body = f'"{n}. " ({body})' if n == max_steps else f'"{n}. " (mission | step "\\n" {body})'
-        lines.append(f'root ::= "1. " (mission | step "\\n" {body})' if max_steps > 1 else 'root ::= "1. " mission')
+    if options and max_steps > 1:
+        body = '"%d. " mission' % max_steps
+        for n in range(max_steps - 1, 1, -1):  # built inside out: line n may end the plan or go on
+            body = f'"{n}. " (mission | step "\\n" {body})'
+        lines.append(f'root ::= "1. " (mission | step "\\n" {body})')
         lines.append(f"step ::= {_alternatives(options)}")
     else:
         lines.append('root ::= "1. " mission')
     lines.append(f"mission ::= {_alternatives([scene.mission])}")
-    text = "\n".join(lines) + "\n"
-    check_grammar(text)
-    return text
+    return "\n".join(lines) + "\n"
+
+
+def _world_grammar(scene: Scene, max_steps: int) -> str:
+    """A grammar whose every sentence is a valid plan: one rule per abstract world state.
+
+    Each line may hold only a step whose preconditions hold after the lines before it,
+    and only if the mission stays achievable afterwards; once the mission is
+    achievable it is the only choice (anything else would lengthen the plan). So the
+    model still chooses the route (which key, which box, which door), but cannot write
+    an invalid plan. If the mission is unreachable the grammar is the mission alone.
+    """
+    world = world_of(scene)
+    steps = candidate_steps(world)
+    start = initial_state(world)
+    order, depth, edges, finishing = [start], {start: 0}, {}, set()
+    for state in order:  # breadth first; `order` grows while we walk it
+        edges[state] = []
+        if not isinstance(apply(world, state, scene.mission), Reason):
+            finishing.add(state)
+            continue
+        if depth[state] + 2 > max_steps:
+            continue
+        for step in steps:
+            nxt = apply(world, state, step)
+            if isinstance(nxt, Reason) or nxt == state:  # a door toggled again changes nothing: no loops
+                continue
+            if nxt not in depth:  # each step adds one object or door to the changed set: depth is exact
+                depth[nxt] = depth[state] + 1
+                order.append(nxt)
+            edges[state].append((step, nxt))
+    live = set(finishing)
+    for state in reversed(order):
+        if any(nxt in live for _, nxt in edges[state]):
+            live.add(state)
+    if start not in live:
+        return 'root ::= "1. " mission\n' + f"mission ::= {_alternatives([scene.mission])}\n"
+    names = {state: f"s{i}" for i, state in enumerate(s for s in order if s in live)}
+    names[start] = "root"
+    lines = []
+    for state in order:
+        if state not in live:
+            continue
+        number = depth[state] + 1
+        if state in finishing:
+            lines.append(f'{names[state]} ::= "{number}. " mission')
+        else:
+            choices = " | ".join(f'"{step}" "\\n" {names[nxt]}' for step, nxt in edges[state] if nxt in live)
+            lines.append(f'{names[state]} ::= "{number}. " ({choices})')
+    lines.append(f"mission ::= {_alternatives([scene.mission])}")
+    return "\n".join(lines) + "\n"
 
 
 def _tokens(name: str, body: str) -> list[str]:
@@ -85,7 +145,7 @@ def _tokens(name: str, body: str) -> list[str]:
         if body[pos] == " ":
             pos += 1
             continue
-        match = re.compile(r'"[^"]*"|[a-z][a-z-]*|[()|]').match(body, pos)
+        match = re.compile(r'"[^"]*"|[a-z][a-z0-9-]*|[()|]').match(body, pos)
         if not match:
             raise GrammarError(f"rule {name!r}: characters outside the template at {body[pos:pos + 12]!r}")
         tokens.append(match.group())
@@ -93,7 +153,7 @@ def _tokens(name: str, body: str) -> list[str]:
     return tokens
 
 
-def _check_sequence(name: str, tokens: list[str], pos: int, rules: dict[str, str]) -> int:
+def _check_sequence(name: str, tokens: list[str], pos: int, rules: dict[str, str], later: set[str]) -> int:
     """Check alternatives of non-empty sequences until a ')' or the end; return the position after."""
     items = 0
     while pos < len(tokens):
@@ -107,7 +167,7 @@ def _check_sequence(name: str, tokens: list[str], pos: int, rules: dict[str, str
             pos += 1
             continue
         if token == "(":
-            pos = _check_sequence(name, tokens, pos + 1, rules)
+            pos = _check_sequence(name, tokens, pos + 1, rules, later)
             if pos >= len(tokens) or tokens[pos] != ")":
                 raise GrammarError(f"rule {name!r}: unbalanced '('")
         elif token.startswith('"'):
@@ -119,8 +179,8 @@ def _check_sequence(name: str, tokens: list[str], pos: int, rules: dict[str, str
         else:
             if token not in rules:
                 raise GrammarError(f"rule {name!r} refers to undefined rule {token!r}")
-            if token in (name, "root"):
-                raise GrammarError(f"rule {name!r}: recursion through {token!r}")
+            if token not in later:
+                raise GrammarError(f"rule {name!r} refers back to {token!r}: a possible recursion")
         items += 1
         pos += 1
     if not items:
@@ -149,8 +209,7 @@ def check_grammar(text: str) -> None:
         raise GrammarError("the first rule must be root")
     names = list(rules)
     for index, (name, body) in enumerate(rules.items()):
-        later = {n: rules[n] for n in names[index + 1 :]}
         tokens = _tokens(name, body)
-        pos = _check_sequence(name, tokens, 0, later | {name: body})
+        pos = _check_sequence(name, tokens, 0, rules, set(names[index + 1 :]))
         if pos != len(tokens):
             raise GrammarError(f"rule {name!r}: unbalanced ')'")
