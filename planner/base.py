@@ -30,6 +30,10 @@ class PlanError(ValueError):
     """Raw text that holds no usable plan; the message says which line and why."""
 
 
+class BackendError(RuntimeError):
+    """A model backend could not answer (server unreachable, prompt too long): reported, never fatal."""
+
+
 @dataclass(frozen=True)
 class PlanResult:
     """A plan (or its absence) with how it was made.

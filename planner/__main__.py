@@ -1,0 +1,115 @@
+"""Command line: plan one scene.
+
+    python -m planner --scene-file FILE|- [--model PATH|NAME] [--mode free|grammar|verified|symbolic] [--json]
+
+Prints the plan (one subtask a line) or, with --json, one JSON record. Exit status:
+0 a plan, 1 no valid plan, 2 unusable input (malformed scene, unusable model, bad
+option). Errors are one line on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict
+
+from planner.base import BackendError, PlanResult
+from planner.decoding import GRAMMAR_STEPS, MODES, DecodeConfig
+from planner.grammar import GrammarError
+from planner.models import ModelError
+from planner.scene_io import SceneParseError, parse_scene
+from planner.symbolic import SymbolicPlanner
+
+
+class UsageError(Exception):
+    pass
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m planner", description="Plan a scene described in the SPEC Part B 2 text format.")
+    parser.add_argument("--scene-file", required=True, help="scene text file, or - for stdin")
+    parser.add_argument("--model", default=None, help="GGUF file path, or 'smollm2' for the embedded model (default)")
+    parser.add_argument("--mode", default="verified", choices=MODES + ("symbolic",))
+    parser.add_argument("--grammar-steps", default="valid", choices=GRAMMAR_STEPS, help="what a grammar allows before the mission")
+    parser.add_argument("--repairs", type=int, default=2, help="back-prompts after an invalid plan (verified mode)")
+    parser.add_argument("--no-fallback", action="store_true", help="fail instead of using the symbolic plan (verified mode)")
+    parser.add_argument("--threads", type=int, default=1, help="llama.cpp threads (default 1)")
+    parser.add_argument("--thinking", action="store_true", help="let a Qwen3 model think (free mode)")
+    parser.add_argument("--ollama", metavar="HOST", default=None, help="use an Ollama server instead of llama.cpp")
+    parser.add_argument("--cache-dir", default=None, help="plan cache directory (default ~/.cache/jaxgrid-planner/plans)")
+    parser.add_argument("--no-cache", action="store_true", help="do not read or write the plan cache")
+    parser.add_argument("--json", action="store_true", help="print one JSON record instead of the plan")
+    return parser
+
+
+def read_scene(path: str) -> str:
+    try:
+        text = sys.stdin.read() if path == "-" else open(path, encoding="utf-8").read()
+    except OSError as err:
+        raise UsageError(f"cannot read scene file {path!r}: {err.strerror}") from None
+    except UnicodeDecodeError:
+        raise UsageError(f"scene file {path!r} is not UTF-8 text") from None
+    parse_scene(text)  # fail early, before a model is loaded
+    return text
+
+
+def make_planner(args):
+    if args.mode == "symbolic":
+        return SymbolicPlanner()
+    if args.threads < 1:
+        raise UsageError("--threads must be at least 1")
+    steps = args.grammar_steps
+    if args.ollama:
+        from planner.ollama import OllamaPlanner
+
+        if args.mode != "free":
+            steps = "none"
+        decode = DecodeConfig(mode=args.mode, grammar_steps=steps, repairs=args.repairs, fallback=not args.no_fallback)
+        try:
+            return OllamaPlanner(model=args.model or "qwen3:30b", host=args.ollama, decode=decode)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+    from planner.cache import PlanCache
+    from planner.llama import LlamaConfig, LlamaCppPlanner
+
+    try:
+        decode = DecodeConfig(mode=args.mode, grammar_steps=steps, repairs=args.repairs, fallback=not args.no_fallback)
+    except ValueError as err:
+        raise UsageError(str(err)) from None
+    config = LlamaConfig(model=args.model, n_threads=args.threads, thinking=args.thinking, decode=decode)
+    cache = None if args.no_cache else PlanCache(args.cache_dir)
+    return LlamaCppPlanner(config, cache=cache)
+
+
+def record(result: PlanResult, planner, mode: str) -> dict:
+    out = asdict(result)
+    out.pop("extra", None)
+    out["steps"] = list(result.steps) if result.steps is not None else None
+    out["failures"] = list(result.failures)
+    out["mode"] = mode
+    out["planner"] = planner.name
+    return out
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        text = read_scene(args.scene_file)
+        planner = make_planner(args)
+        result = planner.plan(text)
+    except (UsageError, SceneParseError, ModelError, GrammarError, BackendError) as err:
+        print(f"planner: error: {err}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(record(result, planner, args.mode)))
+    elif result.ok:
+        print("\n".join(result.steps))
+    if not result.ok:
+        print(f"planner: no valid plan: {result.error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""The decoding modes, written once for every LLM backend.
+
+A backend supplies `generate(messages, grammar) -> Generation`; this module turns it
+into a plan: `free` parses the raw answer, `grammar` constrains it with the scene's
+GBNF, `verified` adds the verifier with back-prompting (the verifier's reason is sent
+back as the next user turn, up to `repairs` times) and then the symbolic plan or a
+failure. Every result records the path that produced it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from planner.base import BackendError, PlanError, PlanResult, parse_plan
+from planner.grammar import plan_grammar
+from planner.prompt import plan_messages, repair_message
+from planner.scene_io import parse_scene
+from planner.symbolic import shortest_plan
+from planner.verify import verify
+
+MODES = ("free", "grammar", "verified")
+GRAMMAR_STEPS = ("none", "present", "useful", "valid")
+
+
+@dataclass(frozen=True)
+class Generation:
+    """One model answer: its text and how many tokens it took."""
+
+    text: str
+    tokens: int
+
+
+@dataclass(frozen=True)
+class DecodeConfig:
+    """How a backend is asked for plans (part of the plan-cache key).
+
+    grammar_steps: which steps a non-final line may hold ("present", "useful" or
+    "valid", see `planner.grammar.plan_grammar`); "none" decodes without a grammar
+    (verified mode on a backend without GBNF). repairs: back-prompts after an invalid
+    plan in verified mode. fallback: use the symbolic plan when no repair succeeds
+    (otherwise the result is a failure).
+    """
+
+    mode: str = "verified"
+    grammar_steps: str = "valid"
+    max_steps: int = 10
+    repairs: int = 2
+    fallback: bool = True
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.grammar_steps not in GRAMMAR_STEPS:
+            raise ValueError(f"grammar_steps must be one of {GRAMMAR_STEPS}, got {self.grammar_steps!r}")
+        if self.mode == "grammar" and self.grammar_steps == "none":
+            raise ValueError("grammar mode needs grammar_steps other than 'none'")
+        if self.repairs < 0:
+            raise ValueError(f"repairs must be >= 0, got {self.repairs}")
+
+
+Generate = Callable[[list, "str | None"], Generation]
+
+
+def grammar_for(scene_text: str, config: DecodeConfig) -> str | None:
+    """The GBNF the mode uses for this scene (None in free mode)."""
+    if config.mode == "free" or config.grammar_steps == "none":
+        return None
+    return plan_grammar(parse_scene(scene_text), max_steps=config.max_steps, steps=config.grammar_steps)
+
+
+def decode(generate: Generate, scene_text: str, config: DecodeConfig) -> PlanResult:
+    """A plan for `scene_text` from `generate` under `config` (never raises for a bad answer)."""
+    start = time.perf_counter()
+    scene = parse_scene(scene_text)
+    grammar = grammar_for(scene_text, config)
+    messages = plan_messages(scene_text)
+    failures, tokens, raw, backend_error = [], 0, "", None
+    attempts = 1 + (config.repairs if config.mode == "verified" else 0)
+    for attempt in range(attempts):
+        try:
+            generation = generate(messages, grammar)
+        except BackendError as err:
+            failures.append("backend_error")
+            if config.mode != "verified":
+                return _result(None, raw, "failed", start, attempt + 1, tokens, failures, str(err))
+            attempts, backend_error = attempt + 1, str(err)
+            break
+        tokens += generation.tokens
+        raw = generation.text
+        try:
+            steps = parse_plan(raw)
+        except PlanError as err:
+            failures.append("parse_error")
+            if config.mode != "verified":
+                return _result(None, raw, "llm_first_try", start, attempt + 1, tokens, failures, str(err))
+            messages = messages + [
+                {"role": "assistant", "content": raw},
+                {"role": "user", "content": f"That answer has no usable plan: {err}. Write a numbered plan."},
+            ]
+            continue
+        if config.mode != "verified":
+            return _result(steps, raw, "llm_first_try", start, 1, tokens, failures)
+        check = verify(steps, scene)
+        if check.ok:
+            return _result(steps, raw, "llm_first_try" if attempt == 0 else "repaired", start, attempt + 1, tokens, failures)
+        failures.append(check.reason.value)
+        messages = messages + [{"role": "assistant", "content": raw}, repair_message(check)]
+    if config.fallback:
+        steps = shortest_plan(scene)
+        if steps is not None:
+            return _result(steps, raw, "fallback", start, attempts, tokens, failures, backend_error)
+        return _result(None, raw, "failed", start, attempts, tokens, failures, "no valid plan: the mission is unreachable")
+    return _result(None, raw, "failed", start, attempts, tokens, failures, backend_error or f"no valid plan after {attempts} attempts")
+
+
+def _result(steps, raw, path, start, attempts, tokens, failures, error=None) -> PlanResult:
+    return PlanResult(
+        steps=steps,
+        raw_text=raw,
+        path=path,
+        latency_s=time.perf_counter() - start,
+        attempts=attempts,
+        tokens_generated=tokens,
+        failures=tuple(failures),
+        error=error,
+    )

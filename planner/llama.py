@@ -1,0 +1,251 @@
+"""llama-cpp-python backend: any GGUF model on the CPU, with grammar, a warm prompt and a plan cache.
+
+Why each choice:
+- The chat prompt is rendered here from the model's own template (GGUF metadata),
+  because `create_chat_completion` cannot pass `enable_thinking=False` to Qwen3.
+- Every plan starts from the same KV state: the system prompt and examples are
+  evaluated once and every generation rewinds to exactly that prefix. Greedy decoding
+  then repeats exactly, and a plan only pays for the scene and the answer tokens.
+- Every grammar is checked twice before llama.cpp samples with it (our template
+  checker, then llama.cpp's own parser through `llama_sampler_init_grammar`, which
+  returns NULL instead of crashing): an invalid grammar would segfault the process.
+- One thread and OMP_WAIT_POLICY=PASSIVE by default: on a small shared machine
+  busy-waiting OpenMP threads collapse throughput.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import importlib.util
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+from jaxgrid.scene import scene_text
+
+from planner.base import BackendError, PlanResult
+from planner.cache import PlanCache, plan_key
+from planner.decoding import DecodeConfig, Generation, decode, grammar_for
+from planner.grammar import GrammarError
+from planner.models import ModelError, file_sha256, resolve_model
+from planner.prompt import PROMPT_VERSION, EXAMPLE_SCENES, plan_messages
+from planner.scene_io import canonical_text, parse_scene
+
+CHATML = (
+    "{% for message in messages %}{{ '<|im_start|>' + message['role'] + '\n' + message['content'] + '<|im_end|>' + '\n' }}"
+    "{% endfor %}{% if add_generation_prompt %}{{ '<|im_start|>assistant\n' }}{% endif %}"
+)
+
+
+def llama_available() -> bool:
+    """Whether llama-cpp-python can be imported (without importing it)."""
+    return importlib.util.find_spec("llama_cpp") is not None
+
+
+@dataclass(frozen=True)
+class LlamaConfig:
+    """How the model is loaded and sampled (all but `model` and `n_threads` are part of the cache key)."""
+
+    model: str | None = None  # a GGUF path, or None / "smollm2" for the embedded default
+    n_threads: int = 1
+    n_ctx: int = 4096
+    n_batch: int = 512
+    seed: int = 0
+    temperature: float = 0.0  # greedy: plans are reproducible
+    max_tokens: int = 200
+    thinking: bool = False  # Qwen3: let the model think (free mode only; a grammar forbids it)
+    decode: DecodeConfig = field(default_factory=DecodeConfig)
+
+    def cache_params(self) -> dict:
+        params = asdict(self)
+        for name in ("model", "n_threads", "n_batch"):
+            params.pop(name)
+        return params
+
+
+def render_chat(template: str, messages: list[dict], add_generation_prompt: bool, thinking: bool, bos: str, eos: str) -> str:
+    """A chat rendered with a Jinja chat template (sandboxed), as Hugging Face renders it."""
+    from jinja2.exceptions import TemplateError
+    from jinja2.sandbox import ImmutableSandboxedEnvironment
+
+    def raise_exception(message):
+        raise TemplateError(message)
+
+    env = ImmutableSandboxedEnvironment(trim_blocks=True, lstrip_blocks=True)
+    env.globals["raise_exception"] = raise_exception
+    return env.from_string(template).render(
+        messages=messages,
+        add_generation_prompt=add_generation_prompt,
+        enable_thinking=thinking,
+        bos_token=bos,
+        eos_token=eos,
+    )
+
+
+@contextlib.contextmanager
+def quiet_native_stderr(enabled: bool):
+    """Silence what llama.cpp's C code writes to fd 2 (it ignores verbose=False for some lines)."""
+    if not enabled:
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+class LlamaCppPlanner:
+    """`Planner` over a GGUF model; loads the model at construction (errors are ModelError)."""
+
+    def __init__(self, config: LlamaConfig = LlamaConfig(), cache: PlanCache | None = None, verbose: bool = False):
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+        self.config = config
+        self.cache = cache
+        self.model_path = resolve_model(config.model)
+        self.name = f"llama.cpp:{self.model_path.name}:{config.decode.mode}"
+        if not llama_available():
+            raise ModelError("llama-cpp-python is not installed: pip install 'jaxgrid-planner[planner]'")
+        import llama_cpp
+
+        self._llama_cpp = llama_cpp
+        start = time.perf_counter()
+        self.llm = self._load(llama_cpp, config, verbose)
+        self.load_s = time.perf_counter() - start
+        self.template = self.llm.metadata.get("tokenizer.chat_template") or CHATML
+        self._bos = self._token_text(self.llm.token_bos())
+        self._eos = self._token_text(self.llm.token_eos())
+        self._prefix: list[int] | None = None
+        self._model_sha: str | None = None
+        self.warm_s = 0.0
+
+    def _load(self, llama_cpp, config: LlamaConfig, verbose: bool):
+        error = None
+        hook = sys.unraisablehook
+        # A failed load leaves a half-built object whose __del__ raises: keep that noise out of the CLI.
+        sys.unraisablehook = lambda *_: None
+        try:
+            with quiet_native_stderr(not verbose):
+                try:
+                    return llama_cpp.Llama(
+                        model_path=str(self.model_path),
+                        n_ctx=config.n_ctx,
+                        n_batch=config.n_batch,
+                        n_threads=config.n_threads,
+                        n_threads_batch=config.n_threads,
+                        seed=config.seed,
+                        verbose=verbose,
+                    )
+                except (ValueError, RuntimeError) as err:
+                    error = str(err)
+                gc.collect()
+        finally:
+            sys.unraisablehook = hook
+        raise ModelError(f"llama.cpp cannot load {str(self.model_path)!r}: {error}")
+
+    # -- prompt --------------------------------------------------------------------------
+    def _token_text(self, token: int) -> str:
+        if token < 0:
+            return ""
+        return self.llm.detokenize([token], special=True).decode("utf-8", errors="ignore")
+
+    def render(self, messages: list[dict]) -> str:
+        thinking = self.config.thinking and self.config.decode.mode == "free"
+        return render_chat(self.template, messages, True, thinking, self._bos, self._eos)
+
+    def tokens(self, messages: list[dict]) -> list[int]:
+        return self.llm.tokenize(self.render(messages).encode("utf-8"), add_bos=True, special=True)
+
+    def warm_up(self) -> None:
+        """Evaluate the shared prompt prefix once (the common start of any two plan prompts)."""
+        if self._prefix is not None:
+            return
+        start = time.perf_counter()
+        a, b = (self.tokens(plan_messages(scene_text(s))) for s in EXAMPLE_SCENES[:2])
+        n = 0
+        while n < min(len(a), len(b)) - 1 and a[n] == b[n]:
+            n += 1
+        self._prefix = a[:n]
+        self.llm.reset()
+        self.llm.eval(self._prefix)
+        self.warm_s = time.perf_counter() - start
+
+    def _rewind(self) -> None:
+        """Back to the warm prefix: later KV entries are dropped, the prefix's are reused bit for bit."""
+        self.warm_up()
+        n = len(self._prefix)
+        if self.llm.n_tokens >= n and list(self.llm.input_ids[:n]) == self._prefix:
+            self.llm.n_tokens = n
+        else:  # something else used the context: evaluate the prefix again
+            self.llm.reset()
+            self.llm.eval(self._prefix)
+
+    # -- generation ------------------------------------------------------------------------
+    def check_grammar(self, grammar: str) -> None:
+        """Raise GrammarError unless llama.cpp's own parser accepts `grammar` (never crashes)."""
+        sampler = self._llama_cpp.llama_sampler_init_grammar(self.llm._model.vocab, grammar.encode("utf-8"), b"root")
+        if not sampler:
+            raise GrammarError("llama.cpp rejected the grammar")
+        self._llama_cpp.llama_sampler_free(sampler)
+
+    def generate(self, messages: list[dict], grammar: str | None) -> Generation:
+        tokens = self.tokens(messages)
+        if len(tokens) + self.config.max_tokens > self.config.n_ctx:
+            raise BackendError(f"the prompt ({len(tokens)} tokens) does not fit n_ctx={self.config.n_ctx}")
+        llama_grammar = None
+        if grammar is not None:
+            self.check_grammar(grammar)
+            llama_grammar = self._llama_cpp.LlamaGrammar.from_string(grammar, verbose=False)
+        self._rewind()
+        out = self.llm.create_completion(
+            prompt=tokens,
+            max_tokens=self.config.max_tokens,
+            temperature=self.config.temperature,
+            top_k=1 if self.config.temperature == 0 else 40,
+            top_p=1.0,
+            min_p=0.0,
+            repeat_penalty=1.0,
+            seed=self.config.seed,
+            grammar=llama_grammar,
+        )
+        return Generation(text=out["choices"][0]["text"], tokens=int(out["usage"]["completion_tokens"]))
+
+    # -- planning --------------------------------------------------------------------------
+    def cache_key(self, text: str) -> str:
+        if self._model_sha is None:
+            self._model_sha = file_sha256(self.model_path)
+        return plan_key(
+            canonical_text(text),
+            parse_scene(text).mission,
+            self._model_sha,
+            PROMPT_VERSION,
+            grammar_for(text, self.config.decode),
+            self.config.cache_params(),
+        )
+
+    def plan(self, text: str) -> PlanResult:
+        """A plan for the scene text (any case). Raises SceneParseError for malformed text only."""
+        key = self.cache_key(text) if self.cache is not None else None
+        if key is not None:
+            hit = self.cache.get(key)
+            if hit is not None:
+                return hit
+        result = decode(self.generate, text, self.config.decode)
+        if key is not None:
+            self.cache.put(key, result)
+        return result
+
+    def with_decode(self, decode_config: DecodeConfig) -> "LlamaCppPlanner":
+        """The same loaded model under other decoding settings (shares the model and its warm prefix)."""
+        self.warm_up()
+        other = object.__new__(LlamaCppPlanner)
+        other.__dict__.update(self.__dict__)
+        other.config = replace(self.config, decode=decode_config)
+        other.name = f"llama.cpp:{self.model_path.name}:{decode_config.mode}"
+        return other
