@@ -49,6 +49,8 @@ MAX_RANDOM_OBJECTS = 4
 KEY_SLOTS = 2 * MAX_DOORS  # a door key (or its box) and the hidden key, per door
 GOAL_SLOT = KEY_SLOTS
 RANDOM_SLOT = KEY_SLOTS + 1
+N_CELL_PICKS = 2 + MAX_DOORS + MAX_RANDOM_OBJECTS + MAX_ROOMS  # goal, agent, keys, random objects, decoys
+N_UNIFORMS = 2 + NUM_COLOURS + 4 * MAX_DOORS + 1 + MAX_ROOMS  # room count, colours, doors, direction, decoys, kind
 assert RANDOM_SLOT + MAX_RANDOM_OBJECTS <= MAX_LISTED
 
 
@@ -92,10 +94,15 @@ def _neighbours_any(mask: jax.Array) -> jax.Array:
     return p[:-2, 1:-1] | p[2:, 1:-1] | p[1:-1, :-2] | p[1:-1, 2:]
 
 
-def _pick_cell(key: jax.Array, mask: jax.Array):
-    """A uniform cell of `mask` as (x, y), and whether the mask had any cell."""
-    flat = jax.random.categorical(key, jnp.where(mask.reshape(-1), 0.0, -jnp.inf))
+def _pick_cell(gumbel: jax.Array, mask: jax.Array):
+    """A uniform cell of `mask` as (x, y) (Gumbel-max over a row of noise), and whether there was one."""
+    flat = jnp.argmax(jnp.where(mask.reshape(-1), gumbel, -jnp.inf))
     return jnp.stack([flat // GRID_SIZE, flat % GRID_SIZE]).astype(jnp.int32), mask.any()
+
+
+def _index(u: jax.Array, n) -> jax.Array:
+    """A uniform integer in [0, n) from a uniform float in [0, 1)."""
+    return jnp.minimum((u * n).astype(jnp.int32), jnp.asarray(n, jnp.int32) - 1)
 
 
 def _put(grid, pos, cell, when):
@@ -135,10 +142,23 @@ def _rooms_connected(grid: jax.Array, n_rooms: jax.Array) -> jax.Array:
 
 
 def _sample_layout(key: jax.Array, params: EnvParams):
-    """One candidate layout and whether it is acceptable."""
-    keys = iter(jax.random.split(key, 40))
+    """One candidate layout and whether it is acceptable.
+
+    All randomness is drawn up front in two calls (one Gumbel row per cell placement,
+    one vector of uniforms for the scalar choices): that keeps the program small,
+    which matters because every PPO run and test compiles it.
+    """
+    k_cells, k_misc = jax.random.split(key)
+    cell_noise = iter(jax.random.gumbel(k_cells, (N_CELL_PICKS + 2, N_CELLS)))
+    uniforms = iter(jax.random.uniform(k_misc, (N_UNIFORMS,)))
+
+    def u(shape=()):
+        size = int(np.prod(shape))
+        values = jnp.stack([next(uniforms) for _ in range(size)]) if size > 1 else next(uniforms)
+        return values.reshape(shape)
+
     room_counts = jnp.array(params.room_counts, jnp.int32)
-    n_rooms = room_counts[jax.random.randint(next(keys), (), 0, len(params.room_counts))]
+    n_rooms = room_counts[_index(u(), len(params.room_counts))]
     t = n_rooms - 1
     room_map = jnp.asarray(ROOM_MAP_T)[t]
     n_doors = jnp.asarray(N_DOORS_T)[t]
@@ -146,17 +166,17 @@ def _sample_layout(key: jax.Array, params: EnvParams):
     ok = jnp.bool_(True)
 
     # --- Between-room doors: distinct colours, lock state by parameter. ---
-    colours = jax.random.permutation(next(keys), NUM_COLOURS).astype(jnp.int32)
+    colours = jnp.argsort(u((NUM_COLOURS,))).astype(jnp.int32)  # a uniform permutation
     door_valid = jnp.arange(MAX_DOORS) < n_doors
-    slot = jax.random.randint(next(keys), (MAX_DOORS,), 0, jnp.asarray(N_CAND_T)[t])
+    slot = _index(u((MAX_DOORS,)), jnp.asarray(N_CAND_T)[t])
     door_pos = jnp.asarray(DOOR_CAND_T)[t, jnp.arange(MAX_DOORS), slot]
     if params.all_doors_open:
         locked = jnp.zeros(MAX_DOORS, bool)
-        is_open = jax.random.bernoulli(next(keys), params.p_open, (MAX_DOORS,))
+        is_open = u((MAX_DOORS,)) < params.p_open
     else:
-        locked = jax.random.bernoulli(next(keys), params.p_locked, (MAX_DOORS,)) & door_valid
+        locked = (u((MAX_DOORS,)) < params.p_locked) & door_valid
         is_open = jnp.zeros(MAX_DOORS, bool)
-    key_in_box = jax.random.bernoulli(next(keys), params.p_key_in_box, (MAX_DOORS,))
+    key_in_box = u((MAX_DOORS,)) < params.p_key_in_box
     door_state = jnp.where(locked, DOOR_LOCKED, jnp.where(is_open, DOOR_OPEN, DOOR_CLOSED))
     for d in range(MAX_DOORS):
         cell = jnp.stack([DOOR, colours[d], door_state[d]]).astype(jnp.uint8)
@@ -167,15 +187,15 @@ def _sample_layout(key: jax.Array, params: EnvParams):
         return grid[..., 0] == EMPTY
 
     # --- Goal: anywhere free, not next to a door. ---
-    goal_pos, has = _pick_cell(next(keys), free_cells() & ~near_door)
+    goal_pos, has = _pick_cell(next(cell_noise), free_cells() & ~near_door)
     ok &= has
     grid = _put(grid, goal_pos, jnp.array([GOAL, GREEN, 0], jnp.uint8), True)
     goal_room = room_map[goal_pos[0], goal_pos[1]]
 
     # --- Agent: anywhere free, random direction (no door rule, as MiniGrid's place_agent). ---
-    agent_pos, has = _pick_cell(next(keys), free_cells())
+    agent_pos, has = _pick_cell(next(cell_noise), free_cells())
     ok &= has
-    agent_dir = jax.random.randint(next(keys), (), 0, 4)
+    agent_dir = _index(u(), 4)
     agent_room = room_map[agent_pos[0], agent_pos[1]]
     agent_cell = jnp.zeros((GRID_SIZE, GRID_SIZE), bool).at[agent_pos[0], agent_pos[1]].set(True)
 
@@ -190,7 +210,7 @@ def _sample_layout(key: jax.Array, params: EnvParams):
     for i, d in enumerate(reversed(range(MAX_DOORS))):
         room = jnp.asarray(KEY_ROOM_T)[t, jnp.maximum(agent_room, 0), d]
         need = locked[d] & (room >= 0)
-        pos, has = _pick_cell(next(keys), placeable(room))
+        pos, has = _pick_cell(next(cell_noise), placeable(room))
         ok &= has | ~need
         colour = colours[d]
         boxed = key_in_box[d]
@@ -216,12 +236,12 @@ def _sample_layout(key: jax.Array, params: EnvParams):
     removed = ((jnp.asarray(POOL_TYPE_T) == KEY) & locked_colour[pool_colour]) | (
         (jnp.asarray(POOL_TYPE_T) == BOX) & boxed_colour[pool_colour]
     )
-    scores = jax.random.gumbel(next(keys), (NUM_POOL,)) + jnp.where(removed, -jnp.inf, 0.0)
+    scores = next(cell_noise)[:NUM_POOL] + jnp.where(removed, -jnp.inf, 0.0)
     _, drawn = jax.lax.top_k(scores, MAX_RANDOM_OBJECTS)
     for s in range(MAX_RANDOM_OBJECTS):
         active = s < cum[-1]
         room = jnp.sum(cum <= s)
-        pos, has = _pick_cell(next(keys), placeable(room))
+        pos, has = _pick_cell(next(cell_noise), placeable(room))
         ok &= has | ~active
         cell = jnp.stack([jnp.asarray(POOL_TYPE_T)[drawn[s]], jnp.asarray(POOL_COLOUR_T)[drawn[s]], 0]).astype(
             jnp.uint8
@@ -232,17 +252,17 @@ def _sample_layout(key: jax.Array, params: EnvParams):
     # --- Locked decoy doors inside rooms, in colours no between-room door uses. ---
     if params.decoy_doors:
         n_decoys = jnp.minimum(n_rooms, NUM_COLOURS - n_doors)
-        room_order = jnp.argsort(-(jax.random.uniform(next(keys), (MAX_ROOMS,)) + (rooms < n_rooms)))
+        room_order = jnp.argsort(-(u((MAX_ROOMS,)) + (rooms < n_rooms)))
         for j in range(MAX_ROOMS):
             active = j < n_decoys
-            pos, has = _pick_cell(next(keys), placeable(room_order[j]))
+            pos, has = _pick_cell(next(cell_noise), placeable(room_order[j]))
             ok &= has | ~active
             colour = colours[jnp.minimum(n_doors + j, NUM_COLOURS - 1)]
             grid = _put(grid, pos, jnp.stack([DOOR, colour, DOOR_LOCKED]).astype(jnp.uint8), active)
 
     # --- Subtask: a uniform kind, then a uniform eligible target of that kind. ---
     kind_ids = jnp.array([KIND_NAMES.index(s) for s in params.subtasks], jnp.int32)
-    kind = kind_ids[jax.random.randint(next(keys), (), 0, len(kind_ids))]
+    kind = kind_ids[_index(u(), len(kind_ids))]
     cand_type = jnp.concatenate([jnp.full(MAX_DOORS, DOOR, jnp.int32), listed[:, 0].astype(jnp.int32)])
     cand_colour = jnp.concatenate([colours[:MAX_DOORS], listed[:, 1].astype(jnp.int32)])
     present = jnp.concatenate([door_valid, (listed[:, 0] > 0) & ~listed_hidden])
@@ -252,7 +272,7 @@ def _sample_layout(key: jax.Array, params: EnvParams):
         allowed = jnp.isin(cand_type, jnp.array(KIND_TARGET_TYPES[k]))
         eligible_by_kind.append(present & allowed & (unlocked | (k != 1)))  # no keyless toggle of locked doors
     eligible = jnp.stack(eligible_by_kind + [jnp.zeros_like(present)])[kind]
-    target = jax.random.categorical(next(keys), jnp.where(eligible, 0.0, -jnp.inf))
+    target = jnp.argmax(jnp.where(eligible, next(cell_noise)[: eligible.shape[0]], -jnp.inf))
     lookup = jnp.asarray(MISSION_LOOKUP)
     mission = jnp.where(
         kind == GOTO_GOAL, lookup[GOTO_GOAL, GOAL, 0], lookup[kind, cand_type[target], cand_colour[target]]
@@ -277,9 +297,13 @@ def _sample_layout(key: jax.Array, params: EnvParams):
 
 
 def generate(key: jax.Array, params: EnvParams) -> EnvState:
-    """A fresh solvable layout (jittable; vmap it for many)."""
-    key, sub = jax.random.split(key)
-    state, ok = _sample_layout(sub, params)
+    """A fresh solvable layout (jittable; vmap it for many).
+
+    Draws candidates until one is acceptable; the loop starts from a placeholder marked
+    unacceptable, so the sampler appears once in the compiled program.
+    """
+    shapes = jax.eval_shape(_sample_layout, key, params)
+    placeholder = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
     def cond(carry):
         _, _, ok, tries = carry
@@ -291,5 +315,5 @@ def generate(key: jax.Array, params: EnvParams) -> EnvState:
         state, ok = _sample_layout(sub, params)
         return key, state, ok, tries + 1
 
-    _, state, _, _ = jax.lax.while_loop(cond, body, (key, state, ok, jnp.int32(1)))
+    _, state, _, _ = jax.lax.while_loop(cond, body, (key, placeholder[0], placeholder[1], jnp.int32(0)))
     return state
