@@ -176,6 +176,11 @@ class LlamaCppPlanner:
         self.llm.eval(self._prefix)
         self.warm_s = time.perf_counter() - start
 
+    def forget_warm_state(self) -> None:
+        """Drop the warm prefix (the next plan pays for the system prompt again): to measure cold latency."""
+        self._prefix = None
+        self.llm.reset()
+
     def _rewind(self) -> None:
         """Back to the warm prefix: later KV entries are dropped, the prefix's are reused bit for bit."""
         self.warm_up()
