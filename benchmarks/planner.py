@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import os
 import platform
@@ -99,14 +100,19 @@ def run_row(planner, cases: list[Case], label: dict, cold_cases: int = 0) -> dic
     """Plan every case with `planner`; return the row's record."""
     reasons = collections.Counter()
     paths = collections.Counter()
-    latencies, tokens = [], []
-    n_valid = n_shortest = n_exact = n_exact14 = n_first_valid = 0
+    latencies, tokens, decided_latencies = [], [], []
+    n_decided, decisions_known = 0, False
+    n_valid = n_shortest = n_exact = n_exact14 = n_first_valid = n_first_shortest = 0
     multi = multi_shortest = 0
     for case in cases:
         result = planner.plan(case.text)
         paths[result.path] += 1
         latencies.append(result.latency_s)
         tokens.append(result.tokens_generated)
+        decisions_known |= result.llm_decisions is not None
+        if result.llm_decisions:
+            n_decided += 1
+            decided_latencies.append(result.latency_s)
         if result.steps is None:
             reasons[result.failures[-1] if result.failures else "no_plan"] += 1
             ok = False
@@ -121,7 +127,9 @@ def run_row(planner, cases: list[Case], label: dict, cold_cases: int = 0) -> dic
         exact = result.steps in case.accepted
         n_exact += exact
         n_exact14 += exact and case.scored_by_paper
-        n_first_valid += ok and result.path in ("llm_first_try", "symbolic")
+        first_try = result.path in ("llm_first_try", "symbolic")
+        n_first_valid += ok and (first_try or result.failures[:1] == ("not_shortest",))
+        n_first_shortest += shortest and first_try
         if len(case.reference) > 1:
             multi += 1
             multi_shortest += shortest
@@ -148,12 +156,15 @@ def run_row(planner, cases: list[Case], label: dict, cold_cases: int = 0) -> dic
         invalid_reasons=dict(sorted(reasons.items())),
         paths=dict(sorted(paths.items())),
         first_try_valid=n_first_valid,
+        first_try_valid_and_shortest=n_first_shortest,
         fallback_rate=paths.get("fallback", 0) / n if n else None,
         latency_median_warm_s=statistics.median(latencies) if latencies else None,
         latency_p90_warm_s=percentile(latencies, 0.9),
         latency_median_cold_s=statistics.median(cold) if cold else None,
         latency_p90_cold_s=percentile(cold, 0.9),
         cold_samples=len(cold),
+        plans_with_llm_decisions=n_decided if decisions_known else None,
+        latency_median_warm_when_llm_decided_s=statistics.median(decided_latencies) if decided_latencies else None,
         tokens_generated_mean=statistics.mean(tokens) if tokens else None,
         tokens_generated_total=sum(tokens),
     )
@@ -169,19 +180,22 @@ def llm_rows(model: str | None, args, paper: list[Case], generated: list[Case], 
     print(f"# {base.model_path.name}: load {base.load_s:.2f} s, system prompt {len(base._prefix)} tokens warmed in "
           f"{time.perf_counter() - start:.2f} s", flush=True)
     model_name = base.model_path.name
-    configs = [("free", "none", free_generated)]
-    for steps in args.grammar_steps:
-        configs.append(("grammar", steps, generated))
-    for steps in args.verified_steps:
-        configs.append(("verified", steps, generated))
+    configs = [("free", "none", "-", free_generated)] if args.free_generated >= 0 else []
+    for decoder in args.decoders:
+        for steps in args.grammar_steps:
+            configs.append(("grammar", steps, decoder, generated))
+        for steps in args.verified_steps:
+            configs.append(("verified", steps, decoder, generated))
     rows = []
-    for mode, steps, gen_cases in configs:
+    for mode, steps, decoder, gen_cases in configs:
         planner = base.with_decode(DecodeConfig(mode=mode, grammar_steps=steps, repairs=args.repairs))
+        if decoder != "-":
+            planner.config = dataclasses.replace(planner.config, decoder=decoder)
         for set_name, cases in (("paper", paper), ("generated", gen_cases)):
             if not cases:
                 continue
-            label = dict(backend="llama.cpp", model=model_name, mode=mode, grammar_steps=steps, scene_set=set_name,
-                         threads=args.threads)
+            label = dict(backend="llama.cpp", model=model_name, mode=mode, grammar_steps=steps, decoder=decoder,
+                         scene_set=set_name, threads=args.threads)
             row = run_row(planner, cases, label, cold_cases=args.cold if set_name == "paper" else 0)
             row["model_load_s"] = base.load_s
             rows.append(row)
@@ -194,20 +208,21 @@ def print_row(row: dict) -> None:
     exact = f"{row['exact']:>2}/{n}" if row["scene_set"] == "paper" else "   -  "
     cold = f"{row['latency_median_cold_s']:.2f}" if row.get("latency_median_cold_s") is not None else "  - "
     paths = " ".join(f"{k}={v}" for k, v in row["paths"].items())
+    decided = "-" if row.get("plans_with_llm_decisions") is None else str(row["plans_with_llm_decisions"])
     reasons = ",".join(f"{k}:{v}" for k, v in row["invalid_reasons"].items()) or "-"
     print(
-        f"{row['model'][:24]:24} {row['mode']:8} {row['grammar_steps']:7} {row['scene_set']:9} {exact:>6} "
+        f"{row['model'][:12]:12} {row['mode']:8} {row['grammar_steps']:7} {row.get('decoder', '-'):7} {row['scene_set']:9} {exact:>6} "
         f"{row['valid']:>4}/{n:<4} {row['valid_and_shortest']:>4}/{n:<4} "
         f"{row['multi_step_valid_and_shortest']:>3}/{row['multi_step_scenes']:<3} "
         f"{(row['fallback_rate'] or 0) * 100:5.1f}% {row['latency_median_warm_s']:6.2f} {row['latency_p90_warm_s']:6.2f} {cold:>6} "
-        f"{row['tokens_generated_mean']:6.1f}  {paths}  invalid: {reasons}",
+        f"{row['tokens_generated_mean']:6.1f} {decided:>7}  {paths}  invalid: {reasons}",
         flush=True,
     )
 
 
 HEADER = (
-    f"{'model':24} {'mode':8} {'grammar':7} {'scenes':9} {'exact':>6} {'valid':>9} {'shortest':>9} {'multi':>7} "
-    f"{'fallbk':>6} {'med_s':>6} {'p90_s':>6} {'cold_s':>6} {'tokens':>6}  paths  invalid reasons"
+    f"{'model':12} {'mode':8} {'grammar':7} {'decoder':7} {'scenes':9} {'exact':>6} {'valid':>9} {'shortest':>9} "
+    f"{'multi':>7} {'fallbk':>6} {'med_s':>6} {'p90_s':>6} {'cold_s':>6} {'tokens':>6} {'decided':>7}  paths  invalid reasons"
 )
 
 
@@ -217,7 +232,7 @@ def print_table_6(rows: list[dict]) -> None:
         print(f"  {model:44} {score:>2}/14   (paper, Ollama)")
     for row in rows:
         if row["scene_set"] == "paper":
-            name = f"{row['model'][:20]} {row['mode']}/{row['grammar_steps']}"
+            name = f"{row['model'][:20]} {row['mode']}/{row['grammar_steps']}/{row.get('decoder', '-')}"
             first = row["first_try_valid"]
             print(f"  {name:44} {row['exact_of_14_scored']:>2}/14   (ours; {row['exact']}/15 all, "
                   f"{row['valid']}/15 valid, {first}/15 valid first try, fallback {row['paths'].get('fallback', 0)})")
@@ -232,6 +247,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-embedded", action="store_true", help="skip the embedded SmolLM2 rows")
     parser.add_argument("--grammar-steps", nargs="*", default=["present", "useful", "valid"])
     parser.add_argument("--verified-steps", nargs="*", default=["valid", "useful"])
+    parser.add_argument("--decoders", nargs="*", default=["gbnf", "choices"], help="constrained decoders to compare")
     parser.add_argument("--repairs", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--cold", type=int, default=3, help="paper scenes re-planned from a cold KV cache per row")

@@ -40,7 +40,9 @@ class PlanResult:
 
     steps: subtasks from `jaxgrid.MISSIONS`, or None when no plan could be produced.
     path: one of `PATHS`. attempts: LLM generations used. failures: the verifier's
-    reason (or "parse_error") for each rejected attempt, in order.
+    reason (or "parse_error", "not_shortest", "backend_error") for each rejected
+    attempt, in order. llm_decisions: how many times the model actually chose between
+    allowed tokens (None when the decoder cannot tell; 0 means the grammar forced the plan).
     """
 
     steps: tuple[str, ...] | None
@@ -52,6 +54,7 @@ class PlanResult:
     failures: tuple[str, ...] = ()
     error: str | None = None
     cached: bool = False
+    llm_decisions: int | None = None
     extra: dict = field(default_factory=dict, compare=False)
 
     @property

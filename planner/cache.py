@@ -62,6 +62,7 @@ class PlanCache:
                 failures=tuple(record["failures"]),
                 error=record["error"],
                 cached=True,
+                llm_decisions=record.get("llm_decisions"),
             )
         except (OSError, ValueError, KeyError, TypeError):
             return None

@@ -14,6 +14,7 @@ handed to llama.cpp.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 from jaxgrid.missions import MISSION_TO_ID
 from jaxgrid.scene import Scene
@@ -21,7 +22,6 @@ from jaxgrid.scene import Scene
 from planner.abstract import Reason, apply, initial_state, world_of
 from planner.symbolic import candidate_steps
 
-GRAMMAR_VERSION = "g1"
 STEP_SETS = ("present", "useful", "valid")
 _LITERAL = re.compile(r'"(?:[a-z ]+|\\n|\d+\. )"')
 _RULE = re.compile(r"^([a-z][a-z0-9-]*) ::= (.+)$")
@@ -53,50 +53,83 @@ def allowed_steps(scene: Scene, steps: str = "useful") -> tuple[str, ...]:
     return tuple(step for step in dict.fromkeys(chosen) if step in MISSION_TO_ID and step != scene.mission)
 
 
-def _alternatives(strings) -> str:
-    return " | ".join(f'"{s}"' for s in strings)
+@dataclass(frozen=True)
+class Node:
+    """One line of a plan being written: its number, whether the mission may go here, and the steps that may.
+
+    steps: (step, index of the node for the next line); indices always grow, so the
+    language is a DAG and every plan in it is finite.
+    """
+
+    number: int
+    ends: bool
+    steps: tuple[tuple[str, int], ...]
 
 
-def plan_grammar(scene: Scene, max_steps: int = 10, steps: str = "useful") -> str:
-    """GBNF text for plans of at most `max_steps` lines ending with the scene's mission.
+@dataclass(frozen=True)
+class PlanLanguage:
+    """The set of plans a constrained decoder may write; `nodes[0]` is the first line."""
+
+    mission: str
+    nodes: tuple[Node, ...]
+
+    def plans(self, limit: int = 100_000):
+        """Every plan of the language (for tests and small languages), depth first."""
+        out = []
+
+        def walk(index, prefix):
+            if len(out) >= limit:
+                return
+            node = self.nodes[index]
+            if node.ends:
+                out.append(prefix + (self.mission,))
+            for step, nxt in node.steps:
+                walk(nxt, prefix + (step,))
+
+        walk(0, ())
+        return out
+
+
+def plan_language(scene: Scene, max_steps: int = 10, steps: str = "useful") -> PlanLanguage:
+    """Plans of at most `max_steps` lines ending with the scene's mission.
 
     steps "present" / "useful": any line but the last holds one of `allowed_steps`.
-    steps "valid": the grammar follows the abstract world itself (see `_world_grammar`).
+    steps "valid": the language follows the abstract world itself (see `_world_language`).
     """
     if not 1 <= max_steps <= 20:
         raise ValueError(f"max_steps must be in 1..20, got {max_steps}")
     if scene.mission not in MISSION_TO_ID:
         raise ValueError(f"unknown mission {scene.mission!r}")
     if steps == "valid":
-        text = _world_grammar(scene, max_steps)
-    else:
-        text = _list_grammar(scene, max_steps, allowed_steps(scene, steps))
-    check_grammar(text)
-    return text
+        return _world_language(scene, max_steps)
+    options = allowed_steps(scene, steps)
+    nodes = tuple(
+        Node(n, True, tuple((step, n) for step in options) if n < max_steps else ()) for n in range(1, max_steps + 1)
+    )
+    return PlanLanguage(scene.mission, _trim(nodes))
 
 
-def _list_grammar(scene: Scene, max_steps: int, options: tuple[str, ...]) -> str:
-    lines = []
-    if options and max_steps > 1:
-        body = '"%d. " mission' % max_steps
-        for n in range(max_steps - 1, 1, -1):  # built inside out: line n may end the plan or go on
-            body = f'"{n}. " (mission | step "\\n" {body})'
-        lines.append(f'root ::= "1. " (mission | step "\\n" {body})')
-        lines.append(f"step ::= {_alternatives(options)}")
-    else:
-        lines.append('root ::= "1. " mission')
-    lines.append(f"mission ::= {_alternatives([scene.mission])}")
-    return "\n".join(lines) + "\n"
+def _trim(nodes: tuple[Node, ...]) -> tuple[Node, ...]:
+    """Only the nodes reachable from the first (node indices are renumbered in order)."""
+    keep, frontier = {0}, [0]
+    while frontier:
+        for _, nxt in nodes[frontier.pop()].steps:
+            if nxt not in keep:
+                keep.add(nxt)
+                frontier.append(nxt)
+    order = sorted(keep)
+    index = {old: new for new, old in enumerate(order)}
+    return tuple(Node(nodes[i].number, nodes[i].ends, tuple((s, index[n]) for s, n in nodes[i].steps)) for i in order)
 
 
-def _world_grammar(scene: Scene, max_steps: int) -> str:
-    """A grammar whose every sentence is a valid plan: one rule per abstract world state.
+def _world_language(scene: Scene, max_steps: int) -> PlanLanguage:
+    """A language whose every plan is valid: one node per abstract world state.
 
     Each line may hold only a step whose preconditions hold after the lines before it,
     and only if the mission stays achievable afterwards; once the mission is
     achievable it is the only choice (anything else would lengthen the plan). So the
     model still chooses the route (which key, which box, which door), but cannot write
-    an invalid plan. If the mission is unreachable the grammar is the mission alone.
+    an invalid plan. If the mission is unreachable the language is the mission alone.
     """
     world = world_of(scene)
     steps = candidate_steps(world)
@@ -122,21 +155,43 @@ def _world_grammar(scene: Scene, max_steps: int) -> str:
         if any(nxt in live for _, nxt in edges[state]):
             live.add(state)
     if start not in live:
-        return 'root ::= "1. " mission\n' + f"mission ::= {_alternatives([scene.mission])}\n"
-    names = {state: f"s{i}" for i, state in enumerate(s for s in order if s in live)}
-    names[start] = "root"
+        return PlanLanguage(scene.mission, (Node(1, True, ()),))
+    kept = [state for state in order if state in live]
+    index = {state: i for i, state in enumerate(kept)}
+    nodes = tuple(
+        Node(depth[state] + 1, state in finishing, tuple((step, index[nxt]) for step, nxt in edges[state] if nxt in live))
+        for state in kept
+    )
+    return PlanLanguage(scene.mission, nodes)
+
+
+def _alternatives(strings) -> str:
+    return " | ".join(f'"{s}"' for s in strings)
+
+
+def to_gbnf(language: PlanLanguage) -> str:
+    """The language as GBNF text, checked against the template (raises GrammarError otherwise)."""
+    names = ["root"] + [f"n{i}" for i in range(1, len(language.nodes))]
     lines = []
-    for state in order:
-        if state not in live:
-            continue
-        number = depth[state] + 1
-        if state in finishing:
-            lines.append(f'{names[state]} ::= "{number}. " mission')
-        else:
-            choices = " | ".join(f'"{step}" "\\n" {names[nxt]}' for step, nxt in edges[state] if nxt in live)
-            lines.append(f'{names[state]} ::= "{number}. " ({choices})')
-    lines.append(f"mission ::= {_alternatives([scene.mission])}")
-    return "\n".join(lines) + "\n"
+    for i, node in enumerate(language.nodes):
+        groups: dict[int, list[str]] = {}
+        for step, nxt in node.steps:
+            groups.setdefault(nxt, []).append(step)
+        choices = ["mission"] if node.ends else []
+        for nxt, group in groups.items():
+            steps = f'"{group[0]}"' if len(group) == 1 else f"({_alternatives(group)})"
+            choices.append(f'{steps} "\\n" {names[nxt]}')
+        body = choices[0] if len(choices) == 1 else f"({' | '.join(choices)})"
+        lines.append(f'{names[i]} ::= "{node.number}. " {body}')
+    lines.append(f"mission ::= {_alternatives([language.mission])}")
+    text = "\n".join(lines) + "\n"
+    check_grammar(text)
+    return text
+
+
+def plan_grammar(scene: Scene, max_steps: int = 10, steps: str = "useful") -> str:
+    """GBNF text of `plan_language(scene, max_steps, steps)`."""
+    return to_gbnf(plan_language(scene, max_steps, steps))
 
 
 def _tokens(name: str, body: str) -> list[str]:

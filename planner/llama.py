@@ -28,7 +28,7 @@ from jaxgrid.scene import scene_text
 from planner.base import BackendError, PlanResult
 from planner.cache import PlanCache, plan_key
 from planner.decoding import DecodeConfig, Generation, decode, grammar_for
-from planner.grammar import GrammarError
+from planner.grammar import GrammarError, PlanLanguage, to_gbnf
 from planner.models import ModelError, file_sha256, resolve_model
 from planner.prompt import PROMPT_VERSION, EXAMPLE_SCENES, plan_messages
 from planner.scene_io import canonical_text, parse_scene
@@ -56,7 +56,14 @@ class LlamaConfig:
     temperature: float = 0.0  # greedy: plans are reproducible
     max_tokens: int = 200
     thinking: bool = False  # Qwen3: let the model think (free mode only; a grammar forbids it)
+    decoder: str = "gbnf"  # constrained decoding by llama.cpp's GBNF sampler, or "choices" (see _generate_choices)
     decode: DecodeConfig = field(default_factory=DecodeConfig)
+
+    def __post_init__(self):
+        if self.decoder not in ("gbnf", "choices"):
+            raise ValueError(f"decoder must be 'gbnf' or 'choices', got {self.decoder!r}")
+        if self.n_threads < 1:
+            raise ValueError(f"n_threads must be at least 1, got {self.n_threads}")
 
     def cache_params(self) -> dict:
         params = asdict(self)
@@ -199,12 +206,16 @@ class LlamaCppPlanner:
             raise GrammarError("llama.cpp rejected the grammar")
         self._llama_cpp.llama_sampler_free(sampler)
 
-    def generate(self, messages: list[dict], grammar: str | None) -> Generation:
+    def generate(self, messages: list[dict], language: PlanLanguage | None) -> Generation:
+        """One answer: unconstrained, or constrained to `language` by the configured decoder."""
         tokens = self.tokens(messages)
         if len(tokens) + self.config.max_tokens > self.config.n_ctx:
             raise BackendError(f"the prompt ({len(tokens)} tokens) does not fit n_ctx={self.config.n_ctx}")
+        if language is not None and self.config.decoder == "choices":
+            return self._generate_choices(tokens, language)
         llama_grammar = None
-        if grammar is not None:
+        if language is not None:
+            grammar = to_gbnf(language)
             self.check_grammar(grammar)
             llama_grammar = self._llama_cpp.LlamaGrammar.from_string(grammar, verbose=False)
         self._rewind()
@@ -220,6 +231,62 @@ class LlamaCppPlanner:
             grammar=llama_grammar,
         )
         return Generation(text=out["choices"][0]["text"], tokens=int(out["usage"]["completion_tokens"]))
+
+    def _generate_choices(self, tokens: list[int], language: PlanLanguage) -> Generation:
+        """Greedy decoding over the language's token trie: the model is only run where it has a choice.
+
+        At each line the allowed continuations ("n. <step>\\n", or "n. <mission>" and
+        end-of-text) are tokenized; tokens all candidates share are appended unread,
+        and where they differ the model's logits pick the best next token among them.
+        Pending tokens are evaluated in one batch just before the next choice, and never
+        if no choice follows, so a plan the language forces costs no model time. This is
+        greedy constrained decoding restricted to each string's own tokenization (a GBNF
+        sampler may also take other spellings of the same text).
+        """
+        if self.config.temperature != 0:
+            raise ValueError("the choices decoder is greedy: use temperature 0 or decoder='gbnf'")
+        self._rewind()
+        eos = self.llm.token_eos()
+        pending = list(tokens[len(self._prefix) :])
+        answer, lines, decisions, index = [], [], 0, 0
+        while True:
+            node = language.nodes[index]
+            options = {}
+            if node.ends:
+                options[tuple(self._encode(f"{node.number}. {language.mission}")) + (eos,)] = (language.mission, None)
+            for step, nxt in node.steps:
+                options.setdefault(tuple(self._encode(f"{node.number}. {step}\n")), (step, nxt))
+            alive, pos = list(options), 0
+            while len(alive) > 1:
+                heads = {option[pos] for option in alive if pos < len(option)}
+                if len(heads) > 1:
+                    self.llm.eval(pending)
+                    pending = []
+                    logits = self._last_logits()
+                    head = max(sorted(heads), key=lambda token: logits[token])
+                    decisions += 1
+                else:
+                    head = heads.pop()
+                pending.append(head)
+                alive = [option for option in alive if pos < len(option) and option[pos] == head]
+                pos += 1
+            chosen = alive[0]
+            pending.extend(chosen[pos:])
+            step, nxt = options[chosen]
+            answer.extend(token for token in chosen if token != eos)
+            lines.append(f"{node.number}. {step}")
+            if nxt is None:
+                return Generation(text="\n".join(lines), tokens=len(answer), decisions=decisions)
+            index = nxt
+
+    def _encode(self, text: str) -> list[int]:
+        return self.llm.tokenize(text.encode("utf-8"), add_bos=False, special=False)
+
+    def _last_logits(self):
+        import numpy as np
+
+        pointer = self._llama_cpp.llama_get_logits_ith(self.llm._ctx.ctx, -1)
+        return np.ctypeslib.as_array(pointer, shape=(self.llm.n_vocab(),))
 
     # -- planning --------------------------------------------------------------------------
     def cache_key(self, text: str) -> str:

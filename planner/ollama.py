@@ -47,7 +47,7 @@ class OllamaPlanner:
     def name(self) -> str:
         return f"ollama:{self.model}:{self.decode.mode}"
 
-    def generate(self, messages: list[dict], grammar: str | None) -> Generation:
+    def generate(self, messages: list[dict], language=None) -> Generation:
         body = json.dumps({"model": self.model, "messages": messages, "stream": False, "options": self.options})
         request = urllib.request.Request(
             self.host.rstrip("/") + "/api/chat", data=body.encode(), headers={"Content-Type": "application/json"}

@@ -118,3 +118,11 @@ def plan_messages(scene_text_: str, system: str = SYSTEM_PROMPT, shots=EXAMPLES)
 def repair_message(result: VerifyResult) -> dict:
     """The back-prompt after an invalid plan: the verifier's first failure, in words."""
     return {"role": "user", "content": f"That plan is wrong: {result.message()}. Write the whole corrected plan."}
+
+
+def shorter_message(length: int, shortest: int) -> dict:
+    """The back-prompt after a valid plan that is longer than it needs to be."""
+    return {
+        "role": "user",
+        "content": f"That plan works but has {length} steps; a plan with {shortest} steps exists. Write the shorter plan.",
+    }

@@ -4,6 +4,7 @@ import pytest
 
 from planner.base import BackendError
 from planner.decoding import DecodeConfig, Generation, decode, grammar_for
+from planner.grammar import to_gbnf
 from planner.paper import paper_scenes
 
 PAPER = {p.id: p for p in paper_scenes()}
@@ -17,8 +18,8 @@ class Backend:
         self.answers = list(answers)
         self.calls = []
 
-    def __call__(self, messages, grammar):
-        self.calls.append((messages, grammar))
+    def __call__(self, messages, language):
+        self.calls.append((messages, language))
         answer = self.answers.pop(0)
         if isinstance(answer, Exception):
             raise answer
@@ -35,7 +36,7 @@ def test_first_try():
     assert result.path == "llm_first_try" and result.steps == PAPER["multi_2"].expected and result.attempts == 1
     messages, grammar = backend.calls[0]
     assert messages[0]["role"] == "system" and messages[-1]["content"] == TEXT.lower()
-    assert grammar == grammar_for(TEXT, DecodeConfig(mode="verified"))
+    assert to_gbnf(grammar) == grammar_for(TEXT, DecodeConfig(mode="verified"))
 
 
 def test_repair_sends_the_verifier_reason_back():
@@ -76,6 +77,18 @@ def test_backend_errors_are_reported_not_raised():
     assert result.path == "failed" and result.error == "server unreachable"
     result = decode(Backend(down), TEXT, DecodeConfig(mode="verified"))
     assert result.path == "fallback" and result.ok and result.failures == ("backend_error",)
+
+
+def test_a_longer_valid_plan_is_sent_back_with_a_length_bound():
+    longer = "1. toggle grey box\n2. pick up grey key\n3. toggle grey door\n4. go to goal"
+    backend = Backend(longer, GOOD)
+    result = decode(backend, TEXT, DecodeConfig(mode="verified"))
+    assert result.path == "repaired" and result.steps == PAPER["multi_2"].expected and result.failures == ("not_shortest",)
+    assert "has 4 steps; a plan with 3 steps exists" in backend.calls[1][0][-1]["content"]
+    first, second = backend.calls[0][1], backend.calls[1][1]
+    assert max(len(p) for p in first.plans()) > 3 and max(len(p) for p in second.plans()) == 3
+    lenient = decode(Backend(longer), TEXT, DecodeConfig(mode="verified", shortest=False))
+    assert lenient.path == "llm_first_try" and len(lenient.steps) == 4
 
 
 @pytest.mark.parametrize("kw", [{"mode": "beam"}, {"grammar_steps": "all"}, {"repairs": -1}, {"mode": "grammar", "grammar_steps": "none"}])

@@ -153,3 +153,14 @@ def test_llama_cpp_accepts_every_generated_grammar():
     assert proc.returncode == 0, f"llama.cpp subprocess died (rc {proc.returncode}): {proc.stderr[-2000:]}"
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert report == {"n": len(grammars), "rejected": []}
+
+
+@pytest.mark.parametrize("steps", STEP_SETS)
+def test_gbnf_text_and_language_hold_the_same_plans(steps):
+    """The GBNF decoder and the choices decoder constrain to exactly the same set of plans."""
+    from planner.base import parse_plan
+    from planner.grammar import plan_language, to_gbnf
+
+    for scene in SCENES[:30]:
+        language = plan_language(scene, max_steps=3, steps=steps)
+        assert sorted(parse_plan(s) for s in _sentences(to_gbnf(language))) == sorted(language.plans())

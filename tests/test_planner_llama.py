@@ -120,3 +120,36 @@ def test_truncated_gguf_fails_to_load_without_crashing(tmp_path):
     broken.write_bytes(b"GGUF" + b"\x00" * 64)
     with pytest.raises(ModelError, match="cannot load"):
         LlamaCppPlanner(LlamaConfig(model=str(broken)))
+
+
+@pytest.fixture(scope="module")
+def choices(planner):
+    from dataclasses import replace
+
+    other = planner.with_decode(DecodeConfig(mode="grammar", grammar_steps="useful", max_steps=4))
+    other.config = replace(other.config, decoder="choices")
+    return other
+
+
+def test_choices_decoder_writes_plans_of_the_language(choices):
+    from planner.grammar import plan_language
+
+    for scene_id in ("multi_2", "multi_4", "pkp_1"):
+        text = PAPER[scene_id].text
+        result = choices.plan(text)
+        language = plan_language(parse_scene(text), max_steps=4, steps="useful")
+        assert result.ok and result.steps in language.plans()
+        assert parse_plan(result.raw_text) == result.steps and result.llm_decisions >= 1
+        assert choices.plan(text).raw_text == result.raw_text  # greedy: the same answer again
+
+
+def test_choices_decoder_runs_no_model_for_a_forced_plan(choices):
+    """With the 'valid' language a scene whose mission is reachable at once has one plan: no decision, no model time."""
+    from dataclasses import replace
+
+    forced = choices.with_decode(DecodeConfig(mode="grammar", grammar_steps="valid"))
+    forced.config = replace(forced.config, decoder="choices")
+    forced.warm_up()
+    result = forced.plan(PAPER["multi_5"].text)
+    assert result.steps == ("go to goal",) and result.llm_decisions == 0
+    assert forced.llm.n_tokens == len(forced._prefix)  # nothing was evaluated past the warm prefix
