@@ -5,11 +5,13 @@ stage received it); plans are tuples of subtask strings from `jaxgrid.missions.M
 """
 
 from planner.base import Planner, PlanResult, PlanError, ScriptedPlanner, parse_plan
+from planner.decoding import DecodeConfig
 from planner.scene_io import canonical_text, parse_scene
 from planner.symbolic import SymbolicPlanner, shortest_plan
 from planner.verify import Reason, VerifyResult, verify
 
 __all__ = [
+    "DecodeConfig",
     "Planner",
     "PlanResult",
     "PlanError",

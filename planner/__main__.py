@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--grammar-steps", default="valid", choices=GRAMMAR_STEPS, help="what a grammar allows before the mission")
     parser.add_argument("--repairs", type=int, default=2, help="back-prompts after an invalid plan (verified mode)")
     parser.add_argument("--no-fallback", action="store_true", help="fail instead of using the symbolic plan (verified mode)")
+    parser.add_argument("--decoder", default="gbnf", choices=("gbnf", "choices"),
+                        help="constrained decoding: llama.cpp's GBNF sampler, or the token-trie decoder (faster)")
     parser.add_argument("--threads", type=int, default=1, help="llama.cpp threads (default 1)")
     parser.add_argument("--thinking", action="store_true", help="let a Qwen3 model think (free mode)")
     parser.add_argument("--ollama", metavar="HOST", default=None, help="use an Ollama server instead of llama.cpp")
@@ -77,7 +79,7 @@ def make_planner(args):
         decode = DecodeConfig(mode=args.mode, grammar_steps=steps, repairs=args.repairs, fallback=not args.no_fallback)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    config = LlamaConfig(model=args.model, n_threads=args.threads, thinking=args.thinking, decode=decode)
+    config = LlamaConfig(model=args.model, n_threads=args.threads, thinking=args.thinking, decoder=args.decoder, decode=decode)
     cache = None if args.no_cache else PlanCache(args.cache_dir)
     return LlamaCppPlanner(config, cache=cache)
 

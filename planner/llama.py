@@ -23,6 +23,8 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 
+import numpy as np
+
 from jaxgrid.scene import scene_text
 
 from planner.base import BackendError, PlanResult
@@ -283,8 +285,6 @@ class LlamaCppPlanner:
         return self.llm.tokenize(text.encode("utf-8"), add_bos=False, special=False)
 
     def _last_logits(self):
-        import numpy as np
-
         pointer = self._llama_cpp.llama_get_logits_ith(self.llm._ctx.ctx, -1)
         return np.ctypeslib.as_array(pointer, shape=(self.llm.n_vocab(),))
 
