@@ -1,0 +1,493 @@
+"""Env throughput, side by side: jaxgrid vs navix vs the original python `minigrid`.
+
+    python benchmarks/throughput.py            # full run (several minutes on 2 cores)
+    python benchmarks/throughput.py --quick    # < 2 minutes; what CI runs after the tests
+    python benchmarks/throughput.py --json out.json --only jaxgrid navix
+
+Every JAX measurement goes through one harness (`time_jax_scan`): a jitted `lax.scan` of K
+steps over a vmapped batch, random actions drawn as one `randint` of shape (n,) per step
+from a key carried in the scan, compiled ahead of time (timed separately as `compile_s`),
+run once untimed, then timed R times with `block_until_ready`; the record holds the median.
+The carry (env state, last observation, reward sum, finished-episode count) is returned, so
+XLA cannot drop the env or its observation as dead code.
+
+Extension point: a suite is a function `suite(cfg: BenchConfig) -> list[dict]` registered
+with `@register("name")`; each dict is one table row (see `record`). Later issues add PPO
+env-steps/s and population-throughput suites the same way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# --- configuration -------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    """How much to measure. `steps_per_repeat` is the target number of env steps in one
+    timed repeat; the scan length is that divided by the batch size, clipped to
+    [min_scan, max_scan], so small batches still run long enough to time."""
+
+    batch_sizes: tuple[int, ...] = (1, 64, 1024, 4096)
+    steps_per_repeat: int = 1_000_000
+    min_scan: int = 100
+    max_scan: int = 2000
+    repeats: int = 5
+    pool_size: int = 1024
+    python_steps: int = 5000  # per repeat, for the python minigrid loop
+    python_repeats: int = 5
+    seed: int = 0
+    # secondary rows (the frame-stacked env, navix's second env) run at these sizes; None = batch_sizes
+    secondary_batch_sizes: tuple[int, ...] | None = None
+    navix_envs: tuple[str, ...] = ("Navix-DoorKey-8x8-v0", "Navix-KeyCorridorS3R3-v0")  # the first is the reference
+
+    def secondary_sizes(self) -> tuple[int, ...]:
+        return self.batch_sizes if self.secondary_batch_sizes is None else self.secondary_batch_sizes
+
+    def scan_length(self, n_envs: int) -> int:
+        return int(min(self.max_scan, max(self.min_scan, self.steps_per_repeat // n_envs)))
+
+
+FULL = BenchConfig()
+QUICK = BenchConfig(batch_sizes=(1, 64, 4096), steps_per_repeat=100_000, min_scan=20, max_scan=500, repeats=3,
+                    pool_size=512, python_steps=2000, python_repeats=3, secondary_batch_sizes=(4096,),
+                    navix_envs=("Navix-DoorKey-8x8-v0",))  # each navix compile costs 10-20 s here
+SMOKE = BenchConfig(batch_sizes=(8,), steps_per_repeat=80, min_scan=10, max_scan=10, repeats=1, pool_size=16,
+                    python_steps=20, python_repeats=1)
+
+SKIPPED = "skipped (not installed)"
+
+
+def record(suite: str, env: str, view: str, n_envs: int, **fields) -> dict:
+    """One table row. Keys carry their units; `steps_per_s` is None for skipped rows."""
+    row = dict(suite=suite, env=env, view=view, n_envs=n_envs, steps_per_s=None, best_steps_per_s=None, compile_s=None,
+               median_repeat_s=None, scan_steps=None, repeats=None, episodes_per_step=None, status="ok")
+    row.update(fields)
+    return row
+
+
+# --- suite registry ------------------------------------------------------------------
+
+SUITES: dict[str, Callable[[BenchConfig], list[dict]]] = {}
+DEFAULT_SUITES: list[str] = []  # what a plain run (and --quick) runs, in order
+
+
+def register(name: str, default: bool = True):
+    """Add a suite `fn(cfg) -> list of records`; `default=False` runs it only under --only."""
+    def add(fn):
+        if name in SUITES:
+            raise ValueError(f"suite {name!r} registered twice")
+        SUITES[name] = fn
+        if default:
+            DEFAULT_SUITES.append(name)
+        return fn
+    return add
+
+
+# --- the one timing harness for every JAX env ------------------------------------------
+
+
+def time_jax_scan(step_batch, carry, aux, n_envs: int, n_actions: int, scan_steps: int, repeats: int,
+                  key: jax.Array) -> dict:
+    """Time `scan_steps` steps of `step_batch(key, carry, actions, aux) -> (carry, reward (n,), done (n,))`.
+
+    `aux` (e.g. a layout pool) is a jit argument rather than a closed-over constant, so it
+    is not baked into the program. Returns steps_per_s (median over repeats), compile_s,
+    median_repeat_s, scan_steps, repeats and episodes_per_step.
+    """
+
+    def run(carry, key, aux):
+        def body(c, _):
+            carry, key, reward_sum, episodes = c
+            key, k_act, k_env = jax.random.split(key, 3)
+            actions = jax.random.randint(k_act, (n_envs,), 0, n_actions)
+            carry, reward, done = step_batch(k_env, carry, actions, aux)
+            return (carry, key, reward_sum + reward.sum(), episodes + done.sum(dtype=jnp.int32)), None
+
+        init = (carry, key, jnp.float32(0), jnp.int32(0))
+        return jax.lax.scan(body, init, None, length=scan_steps)[0]
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(run).lower(carry, key, aux).compile()
+    compile_s = time.perf_counter() - t0
+
+    out = jax.block_until_ready(compiled(carry, key, aux))  # warm-up, untimed
+    times, episodes = [], []
+    for _ in range(repeats):
+        carry, key = out[0], out[1]
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(carry, key, aux))
+        times.append(time.perf_counter() - t0)
+        episodes.append(int(out[3]))
+    median_s = statistics.median(times)
+    return dict(steps_per_s=n_envs * scan_steps / median_s, best_steps_per_s=n_envs * scan_steps / min(times),
+                compile_s=compile_s, median_repeat_s=median_s, scan_steps=scan_steps, repeats=repeats,
+                episodes_per_step=statistics.median(episodes) / (n_envs * scan_steps))
+
+
+# --- jaxgrid ---------------------------------------------------------------------------
+
+JAXGRID_VIEWS = {"see-through": True, "occluded": False}
+
+
+@functools.lru_cache(maxsize=4)
+def layout_pool(size: int, seed: int, see_through_walls: bool):
+    """(pool, seconds to make it). One jitted generation serves both view modes: layouts
+    do not depend on the view, so the occluded pool re-observes the same states (this
+    saves a second compile of the generator, ~10-20 s of CPU). Cached across rows; the
+    seconds include compiling the generator the first time."""
+    import jaxgrid
+    from jaxgrid import wrappers as W
+
+    if not see_through_walls:
+        pool, pool_s = layout_pool(size, seed, True)
+        t0 = time.perf_counter()
+        obs = jax.jit(jax.vmap(jaxgrid.observe, in_axes=(0, None)), static_argnums=1)(pool.states, False)
+        return jax.block_until_ready(pool.replace(obs=obs)), pool_s + time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lowered = jax.jit(W.make_pool, static_argnums=(1, 2)).lower(jax.random.PRNGKey(seed), jaxgrid.EnvParams(), size)
+    try:  # the pool is made once, untimed: a cheaper compile beats a faster generator here
+        make = lowered.compile(compiler_options={"xla_backend_optimization_level": 0})
+    except Exception:
+        make = lowered.compile()
+    pool = jax.block_until_ready(make(jax.random.PRNGKey(seed)))
+    return pool, time.perf_counter() - t0
+
+
+JAXGRID_MODES = {
+    "auto_reset": "jaxgrid auto_reset_step",
+    "train": "jaxgrid train_step (4-frame stack)",
+    # breakdown modes (the jaxgrid-breakdown suite): remove parts to see what the step costs
+    "step": "jaxgrid step, no auto-reset",
+    "dynamics": "jaxgrid step, obs unused (dynamics)",
+}
+
+
+def measure_jaxgrid(n_envs: int, scan_steps: int, repeats: int, *, see_through_walls: bool = True,
+                    mode: str = "auto_reset", pool_size: int = 1024, seed: int = 0) -> dict:
+    """jaxgrid with random actions. mode "auto_reset": `auto_reset_step` from a layout pool
+    made before timing (with a key per env per step, split inside the loop as a training
+    loop does); "train": the 4-frame training env `train_step`; "step": plain `step`, no
+    reset; "dynamics": `step` with the observation left unused, so XLA drops it."""
+    import jaxgrid
+    from jaxgrid import wrappers as W
+
+    if mode not in JAXGRID_MODES:
+        raise ValueError(f"unknown mode {mode!r}; choose one of {', '.join(JAXGRID_MODES)}")
+    params = jaxgrid.EnvParams(see_through_walls=see_through_walls)
+    k_reset, k_run = jax.random.split(jax.random.PRNGKey(seed + 1))
+    pool, pool_s = layout_pool(pool_size, seed, see_through_walls)
+    reset_keys = jax.random.split(k_reset, n_envs)
+    env_keys = lambda key: jax.random.split(key, n_envs)  # noqa: E731
+    if mode == "train":
+        carry = jax.vmap(W.train_reset, in_axes=(0, None))(reset_keys, pool)
+        train_step = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
+
+        def step_batch(key, state, actions, pool):
+            state, _, reward, terminated, truncated, _ = train_step(env_keys(key), state, actions, params, pool)
+            return state, reward, terminated | truncated  # the stacked obs is part of the state
+    elif mode == "auto_reset":
+        carry = jax.vmap(W.reset_from_pool, in_axes=(0, None))(reset_keys, pool)
+        auto_reset_step = jax.vmap(W.auto_reset_step, in_axes=(0, 0, 0, None, None))
+
+        def step_batch(key, carry, actions, pool):
+            state, obs, reward, terminated, truncated, _ = auto_reset_step(
+                env_keys(key), carry[0], actions, params, pool)
+            return (state, obs), reward, terminated | truncated
+    else:
+        carry = jax.vmap(W.reset_from_pool, in_axes=(0, None))(reset_keys, pool)
+        step = jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None))  # its key is unused
+
+        def step_batch(key, carry, actions, pool):
+            state, obs, reward, terminated, truncated, _ = step(key, carry[0], actions, params)
+            return (state, carry[1] if mode == "dynamics" else obs), reward, terminated | truncated
+
+    result = time_jax_scan(step_batch, carry, pool, n_envs, jaxgrid.NUM_ACTIONS, scan_steps, repeats, k_run)
+    return dict(result, pool_size=pool_size, pool_make_s=pool_s)
+
+
+@register("jaxgrid")
+def jaxgrid_suite(cfg: BenchConfig) -> list[dict]:
+    variants = [("auto_reset", view, cfg.batch_sizes) for view in JAXGRID_VIEWS]
+    variants.append(("train", "see-through", cfg.secondary_sizes()))
+    return _jaxgrid_rows(cfg, variants)
+
+
+@register("jaxgrid-breakdown", default=False)
+def jaxgrid_breakdown_suite(cfg: BenchConfig) -> list[dict]:
+    """What a step costs, at the largest batch size: auto-reset vs plain step vs dynamics,
+    and the harness's own floor (scan + random actions, no env)."""
+    n = max(cfg.batch_sizes)
+    variants = [(mode, view, (n,)) for view in JAXGRID_VIEWS for mode in ("auto_reset", "step", "dynamics")]
+    rows = _jaxgrid_rows(cfg, variants, suite="jaxgrid-breakdown")
+
+    def no_env(key, count, actions, aux):
+        return count + actions, jnp.zeros(n), jnp.zeros(n, bool)
+
+    result = time_jax_scan(no_env, jnp.zeros(n, jnp.int32), None, n, 7, cfg.scan_length(n), cfg.repeats,
+                           jax.random.PRNGKey(cfg.seed))
+    rows.append(record("jaxgrid-breakdown", "harness only (scan + randint)", "-", n, **result))
+    _progress(rows[-1])
+    return rows
+
+
+def _jaxgrid_rows(cfg: BenchConfig, variants, suite: str = "jaxgrid") -> list[dict]:
+    rows = []
+    for mode, view, sizes in variants:
+        for n in sizes:
+            result = measure_jaxgrid(n, cfg.scan_length(n), cfg.repeats, see_through_walls=JAXGRID_VIEWS[view],
+                                     mode=mode, pool_size=cfg.pool_size, seed=cfg.seed)
+            rows.append(record(suite, JAXGRID_MODES[mode], view, n, **result))
+            _progress(rows[-1])
+    return rows
+
+
+# --- navix -----------------------------------------------------------------------------
+
+# DoorKey-8x8 is the reference for the ratio column; navix 0.7.4 has no ObstructedMaze, and
+# KeyCorridorS3R3 (three rooms, a locked door, a key) is its closest multi-room env. Which
+# of them run is `BenchConfig.navix_envs`.
+NAVIX_REFERENCE = "Navix-DoorKey-8x8-v0"
+NAVIX_VIEW = "first-person (see-through)"
+
+
+@functools.lru_cache(maxsize=None)
+def _navix_env(name: str):
+    import navix as nx
+
+    env = nx.make(name, observation_fn=nx.observations.symbolic_first_person)
+    return env, jax.jit(env.reset)
+
+
+def measure_navix(name: str, n_envs: int, scan_steps: int, repeats: int, *, seed: int = 0) -> dict:
+    """navix with its own auto-reset (`Environment.step` does `lax.cond(done, reset, _step)`,
+    which becomes a select under vmap) and the 7x7 egocentric symbolic view that is the
+    closest to jaxgrid's observation (navix's first-person view has no occlusion)."""
+    env, reset_one = _navix_env(name)
+    k_reset, k_env, k_run = jax.random.split(jax.random.PRNGKey(seed), 3)
+    # One compiled single-env reset, tiled to the batch with a distinct reset key per env:
+    # a vmapped reset would cost a compile per batch size, and the first layouts do not
+    # matter to the timing (every later episode gets its own key's layout).
+    first = reset_one(k_reset)
+    carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_envs,) + jnp.shape(x)), first)
+    carry = carry.replace(state=carry.state.replace(key=jax.random.split(k_env, n_envs)))
+    env_step = jax.vmap(env.step)
+
+    def step_batch(key, timestep, actions, aux):
+        del key, aux  # navix keeps its reset key in the state
+        timestep = env_step(timestep, actions)
+        return timestep, timestep.reward, timestep.step_type > 0
+
+    return time_jax_scan(step_batch, carry, None, n_envs, len(env.action_set), scan_steps, repeats, k_run)
+
+
+@register("navix")
+def navix_suite(cfg: BenchConfig) -> list[dict]:
+    try:
+        import navix  # noqa: F401
+    except ImportError:
+        return [record("navix", name, NAVIX_VIEW, n, status=SKIPPED) for name, n in _navix_rows(cfg)]
+    rows = []
+    for name, n in _navix_rows(cfg):
+        try:
+            result = measure_navix(name, n, cfg.scan_length(n), cfg.repeats, seed=cfg.seed)
+            rows.append(record("navix", name, NAVIX_VIEW, n, **result))
+        except Exception as err:  # an optional comparison must not sink the whole run
+            rows.append(record("navix", name, NAVIX_VIEW, n, status=f"error: {type(err).__name__}: {err}"))
+        _progress(rows[-1])
+    return rows
+
+
+def _navix_rows(cfg: BenchConfig) -> list[tuple[str, int]]:
+    """(env, n_envs) pairs: the reference env at every batch size, the others at the secondary sizes."""
+    return [(name, n) for name in cfg.navix_envs
+            for n in (cfg.batch_sizes if name == NAVIX_REFERENCE else cfg.secondary_sizes())]
+
+
+# --- python minigrid -------------------------------------------------------------------
+
+MINIGRID_ENVS = ("MiniGrid-DoorKey-8x8-v0", "MiniGrid-KeyCorridorS3R3-v0")
+MINIGRID_REFERENCE = "MiniGrid-DoorKey-8x8-v0"
+MINIGRID_VIEW = "first-person (occluded)"
+
+
+def measure_minigrid(name: str, steps: int, repeats: int, *, seed: int = 0) -> dict:
+    """One python env from `gymnasium.make`, random actions, reset on terminated or truncated."""
+    import gymnasium as gym
+    import minigrid  # noqa: F401  (registers the envs)
+
+    env = gym.make(name)
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    times, episodes = [], []
+    for _ in range(repeats):
+        actions = rng.integers(0, env.action_space.n, size=steps).tolist()
+        ended = 0
+        t0 = time.perf_counter()
+        for a in actions:
+            _, _, terminated, truncated, _ = env.step(a)
+            if terminated or truncated:
+                env.reset()
+                ended += 1
+        times.append(time.perf_counter() - t0)
+        episodes.append(ended)
+    env.close()
+    median_s = statistics.median(times)
+    return dict(steps_per_s=steps / median_s, best_steps_per_s=steps / min(times), median_repeat_s=median_s,
+                scan_steps=steps, repeats=repeats,
+                episodes_per_step=statistics.median(episodes) / steps)
+
+
+@register("minigrid")
+def minigrid_suite(cfg: BenchConfig) -> list[dict]:
+    try:
+        import gymnasium  # noqa: F401
+        import minigrid  # noqa: F401
+    except ImportError:
+        return [record("minigrid", name, MINIGRID_VIEW, 1, status=SKIPPED) for name in MINIGRID_ENVS]
+    rows = []
+    for name in MINIGRID_ENVS:
+        try:
+            result = measure_minigrid(name, cfg.python_steps, cfg.python_repeats, seed=cfg.seed)
+            rows.append(record("minigrid", name, MINIGRID_VIEW, 1, **result))
+        except Exception as err:
+            rows.append(record("minigrid", name, MINIGRID_VIEW, 1, status=f"error: {type(err).__name__}: {err}"))
+        _progress(rows[-1])
+    return rows
+
+
+# --- ratios, table, header -------------------------------------------------------------
+
+
+def add_ratios(rows: list[dict]) -> list[dict]:
+    """ratio_vs_navix_doorkey8x8: steps/s over navix DoorKey-8x8's at the same n_envs;
+    ratio_vs_minigrid: over python minigrid DoorKey-8x8's (one env)."""
+    navix_ref = {r["n_envs"]: r["steps_per_s"] for r in rows if r["env"] == NAVIX_REFERENCE and r["steps_per_s"]}
+    minigrid_ref = next((r["steps_per_s"] for r in rows if r["env"] == MINIGRID_REFERENCE and r["steps_per_s"]), None)
+    for r in rows:
+        sps = r["steps_per_s"]
+        nav = navix_ref.get(r["n_envs"])
+        r["ratio_vs_navix_doorkey8x8"] = sps / nav if sps and nav else None
+        r["ratio_vs_minigrid"] = sps / minigrid_ref if sps and minigrid_ref else None
+    return rows
+
+
+def _fmt(value, spec: str, missing: str = "-") -> str:
+    return missing if value is None else format(value, spec)
+
+
+COLUMNS = (("env", 36), ("view", 26), ("n_envs", 6), ("steps/s", 12), ("x navix DK8", 11), ("x minigrid", 10),
+           ("compile s", 9))
+
+
+def format_row(r: dict) -> str:
+    if r["status"] != "ok":
+        cells = (r["env"], r["view"], str(r["n_envs"]), r["status"])
+        return f"{cells[0]:<36} {cells[1]:<26} {cells[2]:>6} {cells[3]}"
+    cells = (r["env"], r["view"], str(r["n_envs"]), _fmt(r["steps_per_s"], ",.0f"),
+             _fmt(r["ratio_vs_navix_doorkey8x8"], ".2f"), _fmt(r["ratio_vs_minigrid"], ",.0f"),
+             _fmt(r["compile_s"], ".1f"))
+    return " ".join(c.ljust(w) if i < 2 else c.rjust(w) for i, (c, (_, w)) in enumerate(zip(cells, COLUMNS)))
+
+
+def format_table(rows: list[dict]) -> str:
+    head = " ".join(name.ljust(w) if i < 2 else name.rjust(w) for i, (name, w) in enumerate(COLUMNS))
+    return "\n".join([head, "-" * len(head)] + [format_row(r) for r in rows])
+
+
+def _version(module: str) -> str:
+    try:
+        from importlib.metadata import version
+        return version(module)
+    except Exception:
+        return "not installed"
+
+
+def _load_average() -> float | None:
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
+
+
+def environment_info() -> dict:
+    return dict(jax_version=jax.__version__, devices=[repr(d) for d in jax.devices()], python=platform.python_version(),
+                machine=platform.machine(), cpu_count=os.cpu_count(), navix_version=_version("navix"),
+                minigrid_version=_version("minigrid"), load_average_1min_start=_load_average())
+
+
+def _progress(row: dict) -> None:
+    sps = _fmt(row["steps_per_s"], ",.0f", row["status"])
+    print(f"  .. {row['env']} [{row['view']}] n={row['n_envs']}: {sps} steps/s", file=sys.stderr, flush=True)
+
+
+# --- CLI -------------------------------------------------------------------------------
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="fewer steps and repeats, no 1024 batch (< 2 min)")
+    p.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)  # tiny config for the test
+    p.add_argument("--json", metavar="PATH", help="write one JSON record per row")
+    p.add_argument("--only", nargs="+", choices=sorted(SUITES), help="run only these suites")
+    p.add_argument("--batch-sizes", type=int, nargs="+", help="override the batch sizes")
+    p.add_argument("--repeats", type=int, help="override the number of timed repeats")
+    return p.parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace) -> BenchConfig:
+    cfg = SMOKE if args.smoke else QUICK if args.quick else FULL
+    if args.batch_sizes:
+        cfg = dataclasses.replace(cfg, batch_sizes=tuple(args.batch_sizes))
+    if args.repeats:
+        cfg = dataclasses.replace(cfg, repeats=args.repeats, python_repeats=args.repeats)
+    return cfg
+
+
+def main(argv=None) -> list[dict]:
+    args = parse_args(argv)
+    cfg = config_from_args(args)
+    info = environment_info()
+    mode = "smoke" if args.smoke else "quick" if args.quick else "full"
+    print(f"env throughput ({mode}): jax {info['jax_version']} on {', '.join(info['devices'])}; "
+          f"{info['cpu_count']} CPUs; navix {info['navix_version']}; minigrid {info['minigrid_version']}")
+    print(f"median of {cfg.repeats} repeats of a jitted scan of ~{cfg.steps_per_repeat:,} env steps "
+          f"(scan length {cfg.min_scan}-{cfg.max_scan}); random actions; auto-reset included; "
+          f"jaxgrid pool {cfg.pool_size} layouts, generated before timing", flush=True)
+    load = info["load_average_1min_start"]
+    if load is not None and load > 0.5 * (os.cpu_count() or 1):
+        print(f"warning: 1-min load average {load:.1f} on {os.cpu_count()} CPUs: other work shares the machine, "
+              f"timings will be low and noisy", flush=True)
+    t0 = time.perf_counter()
+    rows = []
+    for name in args.only or DEFAULT_SUITES:
+        rows.extend(SUITES[name](cfg))
+    add_ratios(rows)
+    print(format_table(rows))
+    wall = time.perf_counter() - t0
+    info["load_average_1min_end"] = _load_average()
+    print(f"total {wall:.0f} s; 1-min load average at start {_fmt(info['load_average_1min_start'], '.1f')}, "
+          f"at end {_fmt(info['load_average_1min_end'], '.1f')}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(dict(info, mode=mode, config=dataclasses.asdict(cfg), wall_s=wall, records=rows), f, indent=1)
+        print(f"wrote {len(rows)} records to {args.json}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,51 @@
+"""Smoke test of benchmarks/throughput.py: the jaxgrid measurement on a tiny config, and --json output."""
+
+import importlib.util
+import json
+import pathlib
+import sys
+
+import pytest
+
+SCRIPT = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "throughput.py"
+
+
+@pytest.fixture(scope="module")
+def throughput():
+    # benchmarks/ is a folder of scripts, not a package: load the script by path.
+    spec = importlib.util.spec_from_file_location("throughput", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the script runs
+    try:
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        sys.modules.pop(spec.name, None)
+
+
+def test_throughput_smoke(throughput, tmp_path, monkeypatch):
+    result = throughput.measure_jaxgrid(8, 10, 1, pool_size=16)
+    row = throughput.record("jaxgrid", "jaxgrid auto_reset_step", "see-through", 8, **result)
+    row = throughput.add_ratios([row])[0]
+    for field in ("suite", "env", "view", "n_envs", "steps_per_s", "compile_s", "median_repeat_s", "scan_steps",
+                  "repeats", "episodes_per_step", "status", "ratio_vs_navix_doorkey8x8", "ratio_vs_minigrid"):
+        assert field in row, field
+    assert row["status"] == "ok" and row["steps_per_s"] > 0 and row["compile_s"] > 0
+    assert row["scan_steps"] == 10 and row["repeats"] == 1 and 0 <= row["episodes_per_step"] <= 1
+    assert "jaxgrid auto_reset_step" in throughput.format_table([row])
+
+    # The CLI end to end on the cheapest suite (python minigrid, or its "skipped" rows).
+    path = tmp_path / "throughput.json"
+    rows = throughput.main(["--smoke", "--only", "minigrid", "--json", str(path)])
+    written = json.loads(path.read_text())
+    assert written["mode"] == "smoke" and written["jax_version"]
+    assert len(written["records"]) == len(rows) == 2
+    for rec in written["records"]:
+        assert rec["suite"] == "minigrid" and "steps_per_s" in rec
+        assert rec["status"] != "ok" or rec["steps_per_s"] > 0
+
+    # A missing optional package gives "skipped" rows, not a crash.
+    monkeypatch.setitem(sys.modules, "navix", None)  # makes `import navix` raise ImportError
+    skipped = throughput.add_ratios(throughput.navix_suite(throughput.SMOKE))
+    assert skipped and all(r["status"] == throughput.SKIPPED and r["steps_per_s"] is None for r in skipped)
+    assert throughput.SKIPPED in throughput.format_table(skipped)
