@@ -47,20 +47,22 @@ def refresh_pool(key: jax.Array, pool: LayoutPool, params: EnvParams, count: int
     )
 
 
-def reset_from_pool(key: jax.Array, pool: LayoutPool) -> tuple[EnvState, Observation]:
-    row = jax.random.randint(key, (), 0, pool.states.step_count.shape[0])
+def _pool_row(pool: LayoutPool, row) -> tuple[EnvState, Observation]:
     take = lambda x: x[row]  # noqa: E731
     return jax.tree.map(take, pool.states), jax.tree.map(take, pool.obs)
 
 
-def auto_reset_step(key: jax.Array, state: EnvState, action, params: EnvParams, pool: LayoutPool):
-    """`step`, and if the episode ended, continue from a pool layout.
+def _random_rows(key: jax.Array, pool: LayoutPool, shape=()) -> jax.Array:
+    return jax.random.randint(key, shape, 0, pool.states.step_count.shape[0])
 
-    The returned obs is the next episode's first obs where an episode ended; the last
-    obs of the finished episode is in `info["final_obs"]` (for truncation bootstrapping).
-    """
-    next_state, obs, reward, terminated, truncated, info = step(key, state, action, params)
-    fresh_state, fresh_obs = reset_from_pool(key, pool)
+
+def reset_from_pool(key: jax.Array, pool: LayoutPool) -> tuple[EnvState, Observation]:
+    return _pool_row(pool, _random_rows(key, pool))
+
+
+def _auto_reset_from_row(row, state: EnvState, action, params: EnvParams, pool: LayoutPool):
+    next_state, obs, reward, terminated, truncated, info = step(None, state, action, params)
+    fresh_state, fresh_obs = _pool_row(pool, row)
     ended = terminated | truncated
     pick = lambda new, old: jnp.where(ended, new, old)  # noqa: E731
     info = dict(info, final_obs=obs)
@@ -72,6 +74,22 @@ def auto_reset_step(key: jax.Array, state: EnvState, action, params: EnvParams, 
         truncated,
         info,
     )
+
+
+def auto_reset_step(key: jax.Array, state: EnvState, action, params: EnvParams, pool: LayoutPool):
+    """`step`, and if the episode ended, continue from a random pool layout (one env).
+
+    The returned obs is the next episode's first obs where an episode ended; the last
+    obs of the finished episode is in `info["final_obs"]` (for truncation bootstrapping).
+    """
+    return _auto_reset_from_row(_random_rows(key, pool), state, action, params, pool)
+
+
+def vec_auto_reset_step(key: jax.Array, states: EnvState, actions, params: EnvParams, pool: LayoutPool):
+    """`auto_reset_step` over a batch of envs with one key: the pool rows are drawn in one call
+    instead of splitting a key per env (which costs about a fifth of a step)."""
+    rows = _random_rows(key, pool, actions.shape)
+    return jax.vmap(_auto_reset_from_row, in_axes=(0, 0, 0, None, None))(rows, states, actions, params, pool)
 
 
 # --- Frame stacking ----------------------------------------------------------------
@@ -123,14 +141,30 @@ def train_reset(key: jax.Array, pool: LayoutPool) -> TrainState:
     return TrainState(env=state, obs=stack_first(obs))
 
 
-def train_step(key: jax.Array, state: TrainState, action, params: EnvParams, pool: LayoutPool):
-    """One auto-resetting, frame-stacked step: (state, stacked obs, reward, terminated, truncated, info).
-
-    `info["final_obs"]` is the finished episode's last *stacked* obs where an episode ended.
-    """
-    env, obs, reward, terminated, truncated, info = auto_reset_step(key, state.env, action, params, pool)
+def _train_step_from_row(row, state: TrainState, action, params: EnvParams, pool: LayoutPool):
+    env, obs, reward, terminated, truncated, info = _auto_reset_from_row(row, state.env, action, params, pool)
     ended = terminated | truncated
     final = stack_push(state.obs, info["final_obs"])
     stacked = stack_push(state.obs, obs, restart=ended)
     info = dict(info, final_obs=final)
     return TrainState(env=env, obs=stacked), stacked, reward, terminated, truncated, info
+
+
+def train_step(key: jax.Array, state: TrainState, action, params: EnvParams, pool: LayoutPool):
+    """One auto-resetting, frame-stacked step: (state, stacked obs, reward, terminated, truncated, info).
+
+    `info["final_obs"]` is the finished episode's last *stacked* obs where an episode ended.
+    """
+    return _train_step_from_row(_random_rows(key, pool), state, action, params, pool)
+
+
+def vec_train_reset(key: jax.Array, pool: LayoutPool, num_envs: int) -> TrainState:
+    """`num_envs` training envs started from random pool rows."""
+    states, obs = _pool_row(pool, _random_rows(key, pool, (num_envs,)))
+    return TrainState(env=states, obs=jax.vmap(stack_first)(obs))
+
+
+def vec_train_step(key: jax.Array, states: TrainState, actions, params: EnvParams, pool: LayoutPool):
+    """`train_step` over a batch of envs with one key (see `vec_auto_reset_step`)."""
+    rows = _random_rows(key, pool, actions.shape)
+    return jax.vmap(_train_step_from_row, in_axes=(0, 0, 0, None, None))(rows, states, actions, params, pool)

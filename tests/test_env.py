@@ -229,3 +229,21 @@ def test_bad_task_mission_and_colour_raise_clear_errors():
         build_state(n_rooms=1, objects=[("pink ball", (2, 2))], agent=((5, 5), 0), mission="go to goal")
     with pytest.raises(ValueError, match="vocabulary"):
         jaxgrid.tokenize("go to 3 keys")
+
+
+def test_vec_steps_match_per_env_steps_and_reset_from_the_pool():
+    params = TRAIN
+    pool = W.make_pool(jax.random.key(0), params, 8)
+    states = W.vec_train_reset(jax.random.key(1), pool, 6)
+    chex.assert_shape(states.obs.image, (6, 4, 7, 7, 3))
+    actions = jnp.array([DONE, LEFT, DONE, FORWARD, RIGHT, DONE])
+    new, obs, reward, terminated, truncated, info = W.vec_train_step(jax.random.key(2), states, actions, params, pool)
+    per_env = jax.vmap(lambda s, a: W.train_step(jax.random.key(0), s, a, params, pool))(states, actions)
+    np.testing.assert_array_equal(terminated, per_env[3])
+    np.testing.assert_array_equal(reward, per_env[2])
+    np.testing.assert_array_equal(info["final_obs"].image, per_env[5]["final_obs"].image)
+    for i in np.flatnonzero(np.asarray(terminated)):
+        assert int(new.env.step_count[i]) == 0 and not np.asarray(obs.image[i, :3]).any()
+        assert any((np.asarray(pool.states.grid[r]) == np.asarray(new.env.grid[i])).all() for r in range(8))
+    for i in np.flatnonzero(~np.asarray(terminated)):
+        np.testing.assert_array_equal(obs.image[i], per_env[1].image[i])
