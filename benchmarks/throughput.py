@@ -169,8 +169,8 @@ def layout_pool(size: int, seed: int, see_through_walls: bool):
 
 
 JAXGRID_MODES = {
-    "auto_reset": "jaxgrid auto_reset_step",
-    "train": "jaxgrid train_step (4-frame stack)",
+    "auto_reset": "jaxgrid vec_auto_reset_step",
+    "train": "jaxgrid vec_train_step (4-frame stack)",
     # breakdown modes (the jaxgrid-breakdown suite): remove parts to see what the step costs
     "step": "jaxgrid step, no auto-reset",
     "dynamics": "jaxgrid step, obs unused (dynamics)",
@@ -179,9 +179,9 @@ JAXGRID_MODES = {
 
 def measure_jaxgrid(n_envs: int, scan_steps: int, repeats: int, *, see_through_walls: bool = True,
                     mode: str = "auto_reset", pool_size: int = 1024, seed: int = 0) -> dict:
-    """jaxgrid with random actions. mode "auto_reset": `auto_reset_step` from a layout pool
-    made before timing (with a key per env per step, split inside the loop as a training
-    loop does); "train": the 4-frame training env `train_step`; "step": plain `step`, no
+    """jaxgrid with random actions. mode "auto_reset": `vec_auto_reset_step` from a layout pool
+    made before timing (one key per batch per step, as the training loop uses it);
+    "train": the 4-frame training env `vec_train_step`; "step": plain `step`, no
     reset; "dynamics": `step` with the observation left unused, so XLA drops it."""
     import jaxgrid
     from jaxgrid import wrappers as W
@@ -192,21 +192,17 @@ def measure_jaxgrid(n_envs: int, scan_steps: int, repeats: int, *, see_through_w
     k_reset, k_run = jax.random.split(jax.random.PRNGKey(seed + 1))
     pool, pool_s = layout_pool(pool_size, seed, see_through_walls)
     reset_keys = jax.random.split(k_reset, n_envs)
-    env_keys = lambda key: jax.random.split(key, n_envs)  # noqa: E731
     if mode == "train":
-        carry = jax.vmap(W.train_reset, in_axes=(0, None))(reset_keys, pool)
-        train_step = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
+        carry = W.vec_train_reset(k_reset, pool, n_envs)
 
         def step_batch(key, state, actions, pool):
-            state, _, reward, terminated, truncated, _ = train_step(env_keys(key), state, actions, params, pool)
+            state, _, reward, terminated, truncated, _ = W.vec_train_step(key, state, actions, params, pool)
             return state, reward, terminated | truncated  # the stacked obs is part of the state
     elif mode == "auto_reset":
         carry = jax.vmap(W.reset_from_pool, in_axes=(0, None))(reset_keys, pool)
-        auto_reset_step = jax.vmap(W.auto_reset_step, in_axes=(0, 0, 0, None, None))
 
         def step_batch(key, carry, actions, pool):
-            state, obs, reward, terminated, truncated, _ = auto_reset_step(
-                env_keys(key), carry[0], actions, params, pool)
+            state, obs, reward, terminated, truncated, _ = W.vec_auto_reset_step(key, carry[0], actions, params, pool)
             return (state, obs), reward, terminated | truncated
     else:
         carry = jax.vmap(W.reset_from_pool, in_axes=(0, None))(reset_keys, pool)
