@@ -180,12 +180,10 @@ def llm_rows(model: str | None, args, paper: list[Case], generated: list[Case], 
     print(f"# {base.model_path.name}: load {base.load_s:.2f} s, system prompt {len(base._prefix)} tokens warmed in "
           f"{time.perf_counter() - start:.2f} s", flush=True)
     model_name = base.model_path.name
-    configs = [("free", "none", "-", free_generated)] if args.free_generated >= 0 else []
-    for decoder in args.decoders:
-        for steps in args.grammar_steps:
-            configs.append(("grammar", steps, decoder, generated))
-        for steps in args.verified_steps:
-            configs.append(("verified", steps, decoder, generated))
+    configs = []
+    for spec in args.rows:
+        mode, steps, decoder = parse_row(spec)
+        configs.append((mode, steps, decoder, free_generated if mode == "free" else generated))
     rows = []
     for mode, steps, decoder, gen_cases in configs:
         planner = base.with_decode(DecodeConfig(mode=mode, grammar_steps=steps, repairs=args.repairs))
@@ -201,6 +199,31 @@ def llm_rows(model: str | None, args, paper: list[Case], generated: list[Case], 
             rows.append(row)
             print_row(row)
     return rows
+
+
+# The default rows: every grammar level once (with the fast decoder where rows would take long with GBNF),
+# and the main rows - the world-following grammar, plain and verified - with both decoders.
+DEFAULT_ROWS = (
+    "free:none:-",
+    "grammar:present:choices",
+    "grammar:useful:choices",
+    "grammar:valid:gbnf",
+    "grammar:valid:choices",
+    "verified:useful:choices",
+    "verified:valid:gbnf",
+    "verified:valid:choices",
+)
+
+
+def parse_row(spec: str) -> tuple[str, str, str]:
+    """"mode:grammar_steps:decoder", e.g. "verified:valid:gbnf" (free mode: "free:none:-")."""
+    parts = spec.split(":")
+    if len(parts) != 3:
+        raise SystemExit(f"--rows entry {spec!r} is not mode:grammar_steps:decoder")
+    DecodeConfig(mode=parts[0], grammar_steps=parts[1])  # validates mode and steps
+    if parts[2] not in ("gbnf", "choices", "-"):
+        raise SystemExit(f"--rows entry {spec!r}: decoder must be gbnf, choices or -")
+    return parts[0], parts[1], parts[2]
 
 
 def print_row(row: dict) -> None:
@@ -245,9 +268,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--model", action="append", default=[], help="extra GGUF file (repeatable)")
     parser.add_argument("--no-embedded", action="store_true", help="skip the embedded SmolLM2 rows")
-    parser.add_argument("--grammar-steps", nargs="*", default=["present", "useful", "valid"])
-    parser.add_argument("--verified-steps", nargs="*", default=["valid", "useful"])
-    parser.add_argument("--decoders", nargs="*", default=["gbnf", "choices"], help="constrained decoders to compare")
+    parser.add_argument("--rows", nargs="*", default=list(DEFAULT_ROWS), help="LLM rows as mode:grammar_steps:decoder")
     parser.add_argument("--repairs", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--cold", type=int, default=3, help="paper scenes re-planned from a cold KV cache per row")
@@ -256,8 +277,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.quick:
         args.generated, args.free_generated = min(args.generated, 40), min(args.free_generated, 10)
-        args.grammar_steps, args.verified_steps, args.cold = ["valid"], ["valid"], 1
+        args.rows, args.cold = ["free:none:-", "grammar:valid:gbnf", "verified:valid:gbnf", "verified:valid:choices"], 1
 
+    for spec in args.rows:
+        parse_row(spec)
     print(f"# planner benchmark on {platform.node()} ({os.cpu_count()} cores), threads={args.threads}, "
           f"load average {os.getloadavg()[0]:.2f}", flush=True)
     paper = paper_cases()

@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="constrained decoding: llama.cpp's GBNF sampler, or the token-trie decoder (faster)")
     parser.add_argument("--threads", type=int, default=1, help="llama.cpp threads (default 1)")
     parser.add_argument("--thinking", action="store_true", help="let a Qwen3 model think (free mode)")
+    parser.add_argument("--max-tokens", type=int, default=None, help="answer token limit (default 200, 2048 with --thinking)")
     parser.add_argument("--ollama", metavar="HOST", default=None, help="use an Ollama server instead of llama.cpp")
     parser.add_argument("--cache-dir", default=None, help="plan cache directory (default ~/.cache/jaxgrid-planner/plans)")
     parser.add_argument("--no-cache", action="store_true", help="do not read or write the plan cache")
@@ -79,7 +80,9 @@ def make_planner(args):
         decode = DecodeConfig(mode=args.mode, grammar_steps=steps, repairs=args.repairs, fallback=not args.no_fallback)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    config = LlamaConfig(model=args.model, n_threads=args.threads, thinking=args.thinking, decoder=args.decoder, decode=decode)
+    max_tokens = args.max_tokens or (2048 if args.thinking else 200)
+    config = LlamaConfig(model=args.model, n_threads=args.threads, thinking=args.thinking, decoder=args.decoder,
+                         max_tokens=max_tokens, decode=decode)
     cache = None if args.no_cache else PlanCache(args.cache_dir)
     return LlamaCppPlanner(config, cache=cache)
 

@@ -11,6 +11,10 @@ Why each choice:
   returns NULL instead of crashing): an invalid grammar would segfault the process.
 - One thread and OMP_WAIT_POLICY=PASSIVE by default: on a small shared machine
   busy-waiting OpenMP threads collapse throughput.
+- Two constrained decoders over the same `PlanLanguage`: llama.cpp's GBNF sampler
+  ("gbnf", the default), or "choices", which walks the language's token trie and runs
+  the model only where the allowed continuations differ (several times faster; a plan
+  the language forces costs no model time at all).
 """
 
 from __future__ import annotations
@@ -48,7 +52,8 @@ def llama_available() -> bool:
 
 @dataclass(frozen=True)
 class LlamaConfig:
-    """How the model is loaded and sampled (all but `model` and `n_threads` are part of the cache key)."""
+    """How the model is loaded and sampled (all but `model`, `n_threads` and `n_batch` are part of the cache key;
+    the model enters the key by its file hash)."""
 
     model: str | None = None  # a GGUF path, or None / "smollm2" for the embedded default
     n_threads: int = 1
