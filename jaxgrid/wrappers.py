@@ -9,6 +9,8 @@ the pool (call it between rollouts) so that training keeps seeing new layouts.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -27,11 +29,13 @@ class LayoutPool:
     cursor: jax.Array  # next row that `refresh_pool` overwrites
 
 
+@partial(jax.jit, static_argnames=("params", "size"))
 def make_pool(key: jax.Array, params: EnvParams, size: int) -> LayoutPool:
     states, obs = jax.vmap(reset, in_axes=(0, None))(jax.random.split(key, size), params)
     return LayoutPool(states=states, obs=obs, cursor=jnp.int32(0))
 
 
+@partial(jax.jit, static_argnames=("params", "count"))
 def refresh_pool(key: jax.Array, pool: LayoutPool, params: EnvParams, count: int) -> LayoutPool:
     """Regenerate `count` consecutive rows (cyclically) starting at the cursor."""
     size = pool.states.step_count.shape[0]

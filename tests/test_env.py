@@ -19,6 +19,12 @@ TRAIN = jaxgrid.EnvParams()
 HIER = jaxgrid.EnvParams(hierarchical=True)
 
 
+@pytest.fixture(scope="module")
+def pool():
+    """Eight generated layouts, shared so the generator compiles once for this module."""
+    return W.make_pool(jax.random.key(0), TRAIN, 8)
+
+
 def R(n, max_steps=121):
     return float(np.float32(1 - 0.9 * (n / max_steps)))
 
@@ -46,8 +52,8 @@ def run(state, actions, params=TRAIN):
     return state, out
 
 
-def test_observation_shapes_and_dtypes():
-    state, obs = jaxgrid.reset(jax.random.key(0), TRAIN)
+def test_observation_shapes_and_dtypes(pool):
+    state, obs = W.reset_from_pool(jax.random.key(0), pool)
     chex.assert_shape(obs.image, (7, 7, 3))
     chex.assert_type(obs.image, jnp.uint8)
     chex.assert_shape(obs.direction, ())
@@ -165,8 +171,8 @@ def test_truncation_at_max_steps():
     assert [o[2] for o in out] == [False, True] and out[1][0] == 0.0
 
 
-def test_frame_stack_zero_fills_and_shifts():
-    _, obs = jaxgrid.reset(jax.random.key(3), TRAIN)
+def test_frame_stack_zero_fills_and_shifts(pool):
+    _, obs = W.reset_from_pool(jax.random.key(3), pool)
     stacked = W.stack_first(obs)
     chex.assert_shape(stacked.image, (4, 7, 7, 3))
     chex.assert_shape(stacked.direction, (4, 4))
@@ -178,9 +184,8 @@ def test_frame_stack_zero_fills_and_shifts():
     assert (restarted.image == stacked.image).all() and (restarted.direction == stacked.direction).all()
 
 
-def test_auto_reset_draws_from_the_pool_and_refresh_rotates_it():
+def test_auto_reset_draws_from_the_pool_and_refresh_rotates_it(pool):
     params = TRAIN
-    pool = W.make_pool(jax.random.key(0), params, 8)
     state, _ = W.reset_from_pool(jax.random.key(1), pool)
     state, obs, reward, terminated, truncated, info = W.auto_reset_step(jax.random.key(2), state, DONE, params, pool)
     assert bool(terminated)
@@ -193,9 +198,8 @@ def test_auto_reset_draws_from_the_pool_and_refresh_rotates_it():
     assert changed[:3] == [True] * 3 and not any(changed[3:])
 
 
-def test_train_step_restarts_the_stack_and_keeps_the_final_obs():
+def test_train_step_restarts_the_stack_and_keeps_the_final_obs(pool):
     params = TRAIN
-    pool = W.make_pool(jax.random.key(0), params, 4)
     state = W.train_reset(jax.random.key(1), pool)
     state, obs, *_ = W.train_step(jax.random.key(2), state, LEFT, params, pool)
     assert obs.image[2].any() and obs.image[3].any()  # two real frames now
@@ -231,14 +235,14 @@ def test_bad_task_mission_and_colour_raise_clear_errors():
         jaxgrid.tokenize("go to 3 keys")
 
 
-def test_vec_steps_match_per_env_steps_and_reset_from_the_pool():
+def test_vec_steps_match_per_env_steps_and_reset_from_the_pool(pool):
     params = TRAIN
-    pool = W.make_pool(jax.random.key(0), params, 8)
     states = W.vec_train_reset(jax.random.key(1), pool, 6)
     chex.assert_shape(states.obs.image, (6, 4, 7, 7, 3))
     actions = jnp.array([DONE, LEFT, DONE, FORWARD, RIGHT, DONE])
-    new, obs, reward, terminated, truncated, info = W.vec_train_step(jax.random.key(2), states, actions, params, pool)
-    per_env = jax.vmap(lambda s, a: W.train_step(jax.random.key(0), s, a, params, pool))(states, actions)
+    new, obs, reward, terminated, truncated, info = jax.jit(W.vec_train_step, static_argnums=3)(
+        jax.random.key(2), states, actions, params, pool)
+    per_env = jax.jit(jax.vmap(lambda s, a: W.train_step(jax.random.key(0), s, a, params, pool)))(states, actions)
     np.testing.assert_array_equal(terminated, per_env[3])
     np.testing.assert_array_equal(reward, per_env[2])
     np.testing.assert_array_equal(info["final_obs"].image, per_env[5]["final_obs"].image)
