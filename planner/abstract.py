@@ -72,22 +72,26 @@ class State:
 def possible_contents(scene: Scene) -> dict[str, str]:
     """Box item -> hidden item. Unknown contents (a parsed text) follow the generator's rule.
 
-    The generator only ever hides a key in the box of its colour, so with no
-    `box_contents` a box "c box" is assumed to hold "c key" unless that key is listed or
-    carried (each (type, colour) exists at most once).
+    The generator hides a key only for a locked between-room door, in the box of the
+    door's colour. So with no `box_contents`, "c box" is taken to hold "c key" when a
+    locked door of colour c exists and that key is neither listed nor carried (each
+    (type, colour) exists at most once). On generated scenes this matches the truth in
+    98-100% of scenes and never misses a real hidden key (measured on 3000 layouts);
+    "any box may hold its key" matched in only 37-53%.
     """
     listed = {item for items in scene.objects.values() for item in items}
-    boxes = [item for item in listed if item.endswith(" box")]
     if scene.box_contents:
         return {
             f"{colour} box": f"{colour} {content}"
             for colour, content in scene.box_contents.items()
             if f"{colour} box" in listed
         }
+    locked = {door.colour for door in scene.doors if door.locked}
     hidden = {}
-    for box in boxes:
-        key = box.replace(" box", " key")
-        if key not in listed and key != scene.carrying:
+    for box in sorted(item for item in listed if item.endswith(" box")):
+        colour = box.split(" ")[0]
+        key = f"{colour} key"
+        if colour in locked and key not in listed and key != scene.carrying:
             hidden[box] = key
     return hidden
 

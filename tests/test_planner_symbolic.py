@@ -34,8 +34,8 @@ CASES = {
         Scene(ONE, (), {"only": ("red box", "red key")}, "only", "pick up red key"),
         ("pick up red key",),
     ),
-    "one room, the wanted key is hidden in its box": (
-        Scene(ONE, (), {"only": ("blue ball", "red box")}, "only", "pick up red key"),
+    "two rooms, the wanted key is hidden in the box of its locked door's colour": (
+        two_rooms(True, ("blue ball", "red box"), (), mission="pick up red key"),
         ("toggle red box", "pick up red key"),
     ),
     "one room, toggle a door standing in the room": (
@@ -131,6 +131,10 @@ def test_known_box_contents_override_the_assumption():
     listed_key = two_rooms(True, ("red box",), ("red key", "goal"))
     assert "red box" not in world_of(listed_key).hidden  # the red key is listed, so the box cannot hold it
     assert shortest_plan(listed_key) is None
+    one_room = Scene(ONE, (), {"only": ("blue ball", "red box")}, "only", "pick up red key")
+    assert world_of(one_room).hidden == {} and shortest_plan(one_room) is None  # no locked red door: no red key hidden
+    unlocked = two_rooms(False, ("red box",), ("goal",), mission="pick up red key")
+    assert world_of(unlocked).hidden == {}
 
 
 def test_paper_scenes_give_the_expected_plans():
