@@ -1,0 +1,135 @@
+"""Checkpoints: save/restore round trip (params, optimiser state, config, counters), path
+resolution, and clear one-line errors for a bad --task or a missing/corrupt checkpoint."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from train import checkpoint as ckpt
+from train import evaluate as ev
+from train import ppo
+from train.network import NetworkConfig, init_params
+
+ROOT = Path(__file__).resolve().parent.parent
+CFG = ppo.PPOConfig(task="toggle", num_envs=64, num_steps=8, num_minibatches=2)
+
+
+@pytest.fixture(scope="module")
+def state():
+    _, params = init_params(jax.random.key(1))
+    opt_state = ppo.make_optimizer(CFG).init(params)
+    return params, opt_state
+
+
+def save(directory, state, step=4096, **meta):
+    params, opt_state = state
+    config = dict(network=CFG.network.to_dict(), ppo=CFG.to_dict())
+    return ckpt.save(directory, step, params, config, dict(dict(update=1, key=[0, 1]), **meta), opt_state=opt_state)
+
+
+def assert_same_tree(a, b):
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_round_trip(tmp_path, state):
+    params, opt_state = state
+    step_dir = save(tmp_path / "run" / "ckpt", state, wall_s=12.5)
+    assert step_dir == (tmp_path / "run" / "ckpt" / "4096").absolute()
+    like_p, like_o = ppo.make_update(CFG).abstract_state()
+    back = ckpt.load(tmp_path / "run", params_like=like_p, opt_state_like=like_o)
+    assert_same_tree(back.params, params)
+    assert_same_tree(back.opt_state, opt_state)
+    assert back.meta["env_steps"] == 4096 and back.meta["update"] == 1 and back.meta["wall_s"] == 12.5
+    assert ppo.PPOConfig.from_dict(back.config["ppo"]) == CFG
+    assert NetworkConfig.from_dict(back.config["network"]) == CFG.network
+    # without a target the params come back as the same nested dict of arrays
+    assert_same_tree(ckpt.load(step_dir).params, params)
+
+
+def test_resolve_run_dir_ckpt_dir_step_dir_and_latest(tmp_path, state):
+    run = tmp_path / "run"
+    for step in (4096, 8192, 12288, 16384):
+        save(run / "ckpt", state, step=step)
+    latest = (run / "ckpt" / "16384").absolute()
+    assert ckpt.resolve(run).absolute() == latest
+    assert ckpt.resolve(run / "ckpt").absolute() == latest
+    assert ckpt.resolve(run / "ckpt" / "12288").name == "12288"
+    assert sorted(p.name for p in (run / "ckpt").iterdir() if p.name.isdigit()) == ["12288", "16384", "8192"]  # keep 3
+    # a step directory copied anywhere under any name still loads
+    shutil.copytree(latest, tmp_path / "goto_goal_expert")
+    assert ckpt.load(tmp_path / "goto_goal_expert").meta["env_steps"] == 16384
+
+
+def test_missing_checkpoint_error_names_the_path(tmp_path):
+    with pytest.raises(ckpt.CheckpointError, match=f"no checkpoint at {tmp_path / 'nope'}"):
+        ckpt.load(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ckpt.CheckpointError, match="no step directories"):
+        ckpt.load(tmp_path / "empty")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ckpt.CheckpointError, match="is a file"):
+        ckpt.load(tmp_path / "file")
+
+
+def test_incomplete_and_corrupt_checkpoints(tmp_path, state):
+    step_dir = save(tmp_path / "a", state)
+    shutil.rmtree(step_dir / "meta")
+    with pytest.raises(ckpt.CheckpointError, match=f"incomplete checkpoint at {step_dir}: missing meta"):
+        ckpt.load(step_dir)
+
+    step_dir = save(tmp_path / "b", state)
+    for f in (step_dir / "params").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"\x00garbage" * 7)
+    with pytest.raises(ckpt.CheckpointError, match=f"corrupt or unreadable checkpoint at {step_dir}"):
+        ckpt.load(step_dir)
+
+    step_dir = save(tmp_path / "c", state)
+    (step_dir / "config" / "metadata").write_text("{not json")
+    with pytest.raises(ckpt.CheckpointError, match=str(step_dir)):
+        ckpt.load(step_dir)
+
+
+def test_evaluate_cli_errors_are_one_line(tmp_path, state, capsys):
+    missing = tmp_path / "missing"
+    assert ev.main([str(missing), "--task", "toggle"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: no checkpoint at {missing}: the path does not exist"
+    step_dir = save(tmp_path / "b", state)
+    for f in (step_dir / "params").rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"junk")
+    assert ev.main([str(step_dir), "--task", "toggle"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"error: corrupt or unreadable checkpoint at {step_dir}") and "\n" not in err
+
+
+def test_ppo_cli_resume_and_out_errors(tmp_path, state, capsys):
+    assert ppo.main(["--task", "toggle", "--out", str(tmp_path / "fresh"), "--resume"]) == 2
+    assert "--resume: no checkpoint under" in capsys.readouterr().err
+    save(tmp_path / "used" / "ckpt", state)
+    assert ppo.main(["--task", "toggle", "--out", str(tmp_path / "used"), "--steps", "1000"]) == 2
+    assert "already holds checkpoints" in capsys.readouterr().err
+    assert ppo.main(["--task", "pickup", "--out", str(tmp_path / "used"), "--resume"]) == 2
+    assert "is a 'toggle' run, not 'pickup'" in capsys.readouterr().err
+    assert ppo.main(["--task", "toggle", "--init-from", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 2
+    assert f"no checkpoint at {tmp_path / 'nope'}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("script", ["train/ppo.py", "train/evaluate.py"])
+def test_bad_task_is_a_clear_usage_error(script):
+    proc = subprocess.run(
+        [sys.executable, script, "--task", "fly"], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 2
+    assert "invalid choice: 'fly'" in proc.stderr and "goto_goal" in proc.stderr
+    assert "Traceback" not in proc.stderr

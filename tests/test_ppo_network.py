@@ -1,0 +1,146 @@
+"""The executor network: shapes and dtypes, the SPEC B3 initialisation, and one GRU pass per
+forward call over the distinct missions (never per sample)."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxgrid
+from jaxgrid import wrappers as W
+from jaxgrid.build import build_state
+from train.network import ActorCritic, MissionGRU, dummy_obs, init_params, param_count
+
+
+@pytest.fixture(scope="module")
+def net():
+    return init_params(jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def obs6():
+    """Six stacked first observations of hand-built layouts with different missions."""
+    missions = ["go to goal", "go to red ball", "pick up blue key", "toggle green box", "go to grey key", "pick up red ball"]
+    objects = [("red ball", (5, 2)), ("blue key", (2, 5)), ("green box", (2, 1), "key"), ("grey key", (7, 7)), ("goal", (8, 8))]
+    states = [build_state(n_rooms=1, objects=objects, agent=((2 + i, 3), i % 4), mission=m) for i, m in enumerate(missions)]
+    states = jax.tree.map(lambda *xs: np.stack(xs), *states)
+    return jax.vmap(W.stack_first)(jax.jit(jax.vmap(jaxgrid.observe))(states))
+
+
+def _eqns(jaxpr):
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    yield from _eqns(inner)
+
+
+def scans(fn, *args):
+    """(length, carry shapes) of every scan in fn's jaxpr."""
+    jaxpr = jax.make_jaxpr(fn)(*args).jaxpr
+    return [
+        (e.params["length"], [v.aval.shape for v in e.outvars[: e.params["num_carry"]]])
+        for e in _eqns(jaxpr)
+        if e.primitive.name == "scan"
+    ]
+
+
+def test_output_shapes(net):
+    model, params = net
+    batch = 37
+    pi, value = jax.jit(lambda p, o: model.apply({"params": p}, o))(params, dummy_obs(batch))
+    chex.assert_shape(pi.logits, (batch, jaxgrid.NUM_ACTIONS))
+    chex.assert_shape(value, (batch,))
+    chex.assert_type([pi.logits, value], [jnp.float32, jnp.float32])
+    feats = jax.eval_shape(lambda p, o: model.apply({"params": p}, o, method=ActorCritic.features), params, dummy_obs(batch))
+    chex.assert_shape(feats, (batch, 16 + 64 + 128))
+    chex.assert_tree_all_finite((pi.logits, value))
+
+
+def test_parameter_count_and_init(net):
+    _, params = net
+    # SPEC B3: "roughly 110k parameters (the GRU is about 62k of them)"
+    assert 105_000 < param_count(params) < 115_000
+    assert 60_000 < param_count(params["gru"]) < 64_000
+    # every linear layer: unit-norm weight vector per output unit, zero bias
+    for name, layer in [("direction", params["direction"])] + [
+        (f"{head}/{k}", v) for head in ("actor", "critic") for k, v in params[head].items()
+    ]:
+        np.testing.assert_allclose(np.linalg.norm(layer["kernel"], axis=0), 1.0, rtol=1e-5, err_msg=name)
+        assert not np.any(layer["bias"]), name
+    # convolutions: orthogonal with gain sqrt(2) on the flattened (2*2*in, out) kernel
+    for k, conv in params["image"].items():
+        w = np.asarray(conv["kernel"]).reshape(-1, conv["kernel"].shape[-1])
+        np.testing.assert_allclose(w.T @ w, 2.0 * np.eye(w.shape[1]), atol=1e-4, err_msg=k)
+
+
+def test_image_encoder_matches_a_native_convolution(net, obs6):
+    """The conv sees (x, y) spatially and frames x channels (oldest first) as input channels,
+    and the patch-matmul convolution equals XLA's: conv 2x2 -> relu -> maxpool 2 -> conv -> relu -> conv -> relu."""
+    model, params = net
+    image = obs6.image.at[:, :3].set(obs6.image[:, 3:])  # all four frames non-zero
+    got = jax.jit(lambda p, im: model.apply({"params": p}, im, method=lambda m, im: m.image(im)))(params, image)
+
+    @jax.jit
+    def reference(p, image):
+        x = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(6, 7, 7, 12).astype(jnp.float32) / 255.0
+        for i, name in enumerate(sorted(p)):
+            x = jax.lax.conv_general_dilated(x, p[name]["kernel"], (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+            x = jax.nn.relu(x + p[name]["bias"])
+            if i == 0:
+                x = jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
+        return x.reshape(6, -1)
+
+    chex.assert_shape(got, (6, 64))
+    np.testing.assert_allclose(got, reference(params["image"], image), atol=1e-5)
+
+
+@pytest.mark.parametrize("batch", [8, 640])
+def test_gru_runs_once_per_distinct_mission(net, batch):
+    model, params = net
+    found = scans(lambda p, o: model.apply({"params": p}, o), params, dummy_obs(batch))
+    # exactly one scan: 32 tokens over the 55 missions, whatever the batch size
+    assert found == [(32, [(jaxgrid.NUM_MISSIONS, 128)])]
+    # restricted to the missions a task can produce (goto_goal: one)
+    found = scans(lambda p: model.apply({"params": p}, np.array([54]), method=ActorCritic.mission_table), params)
+    assert found == [(32, [(1, 128)])]
+
+
+def test_mission_table_gathers_each_samples_own_mission(net, obs6):
+    model, params = net
+
+    @jax.jit
+    def check(p, obs):
+        table = model.apply({"params": p}, method=ActorCritic.mission_table)
+        feats = model.apply({"params": p}, obs, table, method=ActorCritic.features)
+        # the GRU run on each sample's own tokens, per sample
+        own = MissionGRU(128).apply({"params": p["gru"]}, model.apply({"params": p}, obs.mission, method=lambda m, t: m.embed(t)))
+        return feats[:, 80:], own, table
+
+    from_table, own, table = check(params, obs6)
+    np.testing.assert_allclose(from_table, own, atol=1e-5)
+    # a table over a subset of missions has the same rows where it is defined
+    ids = np.unique(np.asarray(obs6.mission_id))
+    sub = jax.jit(lambda p: model.apply({"params": p}, ids, method=ActorCritic.mission_table))(params)
+    np.testing.assert_allclose(sub[ids], table[ids], atol=1e-6)
+
+
+def test_gru_matches_pytorch_convention():
+    """n = tanh(W_in x + b_in + r * (W_hn h + b_hn)), gates in r, z, n order (PyTorch's GRU)."""
+    gru = MissionGRU(4)
+    x = jax.random.normal(jax.random.key(1), (2, 3, 5))
+    p = gru.init(jax.random.key(2), x)["params"]
+    h = np.zeros((2, 4))
+    sig = lambda v: 1 / (1 + np.exp(-v))  # noqa: E731
+    for t in range(3):
+        gi = np.asarray(x[:, t]) @ p["w_i"] + p["b_i"]
+        gh = h @ p["w_h"] + p["b_h"]
+        r, z = sig(gi[:, :4] + gh[:, :4]), sig(gi[:, 4:8] + gh[:, 4:8])
+        n = np.tanh(gi[:, 8:] + r * gh[:, 8:])
+        h = (1 - z) * n + z * h
+    np.testing.assert_allclose(gru.apply({"params": p}, x), h, atol=1e-5)

@@ -1,0 +1,145 @@
+"""Checkpoints with orbax: parameters, optimiser state, the run's configuration and counters.
+
+Layout (one orbax step directory per save, inside a run's `ckpt/` folder):
+
+    RUN/ckpt/<env_step>/params      the network parameters (StandardSave)
+                       /opt_state   the optimiser state, for `--resume` (optional)
+                       /config      JSON: {"format", "network": NetworkConfig, "ppo": PPOConfig fields}
+                       /meta        JSON: {"env_steps", "update", "key", "wall_s", ...}
+
+`load(path)` accepts a run directory, its `ckpt/` folder (the latest step is used) or one
+step directory, so a committed model can be a copied step directory of any name. Every
+failure (missing path, not a checkpoint, unreadable or corrupt files) is a
+`CheckpointError` whose message names the path; the CLIs print it as one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+FORMAT = 1
+CKPT_DIR = "ckpt"
+REQUIRED_ITEMS = ("params", "config", "meta")
+
+
+class CheckpointError(Exception):
+    """A checkpoint is missing, incomplete or unreadable; the message names the path."""
+
+
+@dataclasses.dataclass
+class Checkpoint:
+    path: Path  # the step directory that was read
+    params: Any
+    config: dict  # {"format", "network", "ppo"}
+    meta: dict  # {"env_steps", "update", "key", ...}
+    opt_state: Any = None  # only when asked for (`opt_state_like`)
+
+
+def _quiet_orbax():
+    # orbax logs every save/restore at INFO through absl; a training log should not drown in it
+    logging.getLogger("absl").setLevel(logging.WARNING)
+
+
+def save(
+    run_ckpt_dir: str | os.PathLike,
+    env_steps: int,
+    params,
+    config: dict,
+    meta: dict,
+    opt_state=None,
+    max_to_keep: int = 3,
+) -> Path:
+    """Write step `env_steps` under `run_ckpt_dir` (created if needed), keeping the newest `max_to_keep`."""
+    _quiet_orbax()
+    directory = Path(run_ckpt_dir).absolute()
+    items = dict(
+        params=ocp.args.StandardSave(params),
+        config=ocp.args.JsonSave(dict(config, format=FORMAT)),
+        meta=ocp.args.JsonSave(dict(meta, env_steps=int(env_steps))),
+    )
+    if opt_state is not None:
+        items["opt_state"] = ocp.args.StandardSave(opt_state)
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, enable_async_checkpointing=False, create=True)
+    with ocp.CheckpointManager(directory, options=options) as manager:
+        manager.save(int(env_steps), args=ocp.args.Composite(**items), force=True)
+        manager.wait_until_finished()
+    return directory / str(int(env_steps))
+
+
+def _step_dirs(directory: Path) -> list[Path]:
+    return sorted((p for p in directory.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name))
+
+
+def resolve(path: str | os.PathLike) -> Path:
+    """The step directory `path` names: itself, or the latest step of a run or `ckpt/` folder."""
+    p = Path(path)
+    if not p.exists():
+        raise CheckpointError(f"no checkpoint at {p}: the path does not exist")
+    if not p.is_dir():
+        raise CheckpointError(f"not a checkpoint: {p} is a file, expected a checkpoint directory")
+    if (p / CKPT_DIR).is_dir():
+        p = p / CKPT_DIR
+    if not (p / "params").exists():
+        steps = _step_dirs(p)
+        if not steps:
+            raise CheckpointError(f"no checkpoint at {p}: no step directories and no params/ inside")
+        p = steps[-1]
+    missing = [item for item in REQUIRED_ITEMS if not (p / item).exists()]
+    if missing:
+        raise CheckpointError(f"incomplete checkpoint at {p}: missing {', '.join(missing)}")
+    return p
+
+
+def latest_step_dir(run_dir: str | os.PathLike) -> Path | None:
+    """The newest step directory of a run, or None if it has none (for `--resume`)."""
+    directory = Path(run_dir) / CKPT_DIR
+    if not directory.is_dir():
+        return None
+    steps = _step_dirs(directory)
+    return steps[-1] if steps else None
+
+
+def load(path: str | os.PathLike, params_like=None, opt_state_like=None) -> Checkpoint:
+    """Read a checkpoint. `params_like` / `opt_state_like` are trees of arrays or
+    `jax.ShapeDtypeStruct`s giving the structure (and sharding) to restore into; without
+    `params_like` the parameters come back as nested dicts of arrays, and the optimiser
+    state is only read when `opt_state_like` is given."""
+    _quiet_orbax()
+    step_dir = resolve(path)
+    if opt_state_like is not None and not (step_dir / "opt_state").exists():
+        raise CheckpointError(f"checkpoint at {step_dir} has no optimiser state (saved params-only), cannot resume")
+    abstract = lambda tree: None if tree is None else jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)  # noqa: E731
+    items = dict(
+        params=ocp.args.StandardRestore(abstract(params_like)),
+        config=ocp.args.JsonRestore(),
+        meta=ocp.args.JsonRestore(),
+    )
+    if opt_state_like is not None:
+        items["opt_state"] = ocp.args.StandardRestore(abstract(opt_state_like))
+    try:
+        restored = ocp.Checkpointer(ocp.CompositeCheckpointHandler()).restore(
+            step_dir.absolute(), args=ocp.args.Composite(**items)
+        )
+    except Exception as e:  # orbax/tensorstore raise many types; all mean "cannot read this"
+        reason = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+        raise CheckpointError(f"corrupt or unreadable checkpoint at {step_dir}: {type(e).__name__}: {reason}") from None
+    config, meta = restored["config"], restored["meta"]
+    if not isinstance(config, dict) or config.get("format") != FORMAT or "network" not in config:
+        raise CheckpointError(f"checkpoint at {step_dir} has an unknown config format: {str(config)[:200]}")
+    if not isinstance(meta, dict) or "env_steps" not in meta:
+        raise CheckpointError(f"checkpoint at {step_dir} has no step count in its meta data")
+    params = restored["params"]
+    bad = [x for x in jax.tree.leaves(params) if not np.all(np.isfinite(np.asarray(x)))]
+    if bad:
+        raise CheckpointError(f"checkpoint at {step_dir} holds non-finite parameters")
+    return Checkpoint(
+        path=step_dir, params=params, config=config, meta=meta, opt_state=restored["opt_state"] if opt_state_like is not None else None
+    )

@@ -1,0 +1,241 @@
+"""Evaluate a policy on fixed eval episodes: mean reward x 100 and success rate, per subtask type.
+
+    python train/evaluate.py runs/goto_goal-s42 --task goto_goal --episodes 1000
+    python train/evaluate.py --policy oracle --task toggle          # the ceiling
+    python train/evaluate.py CKPT --task all --json out/all.json
+
+Episodes: every episode starts from a fresh `jaxgrid.reset` with a key drawn from a fixed
+eval seed (`EVAL_SEED`, folded with the task), never from a training pool, so every model
+and the oracle see the same layouts for a task. The model acts greedily (argmax of its
+logits). Intervals are 95%: the normal approximation (mean +- 1.96 s / sqrt(n)) for the
+mean reward (clipped to [0, 100]), the Wilson score interval for the success rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import math
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):  # `python train/evaluate.py`: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxgrid
+from jaxgrid import wrappers as W
+from jaxgrid.missions import KIND_NAMES, MISSION_KIND
+from train import checkpoint as ckpt
+from train.network import ActorCritic, NetworkConfig, init_params
+from train.oracle import oracle_action
+
+EVAL_SEED = 20_260_921
+POLICIES = ("model", "oracle", "random")
+
+
+def eval_keys(task: str, episodes: int, seed: int = EVAL_SEED) -> jax.Array:
+    """The fixed episode keys of a task: the same layouts for every policy evaluated on it."""
+    return jax.random.split(jax.random.fold_in(jax.random.key(seed), jaxgrid.TASKS.index(task)), episodes)
+
+
+# --- policies: (policy_params, env states (E,), stacked obs (E,), key) -> actions (E,) ----
+
+
+@functools.lru_cache(maxsize=None)
+def model_policy(config: NetworkConfig):
+    """Greedy (argmax) actions of the network; policy_params = (params, mission table)."""
+    model = ActorCritic(config)
+
+    def act(policy_params, state, obs, key):
+        params, table = policy_params
+        pi, _ = model.apply({"params": params}, obs, table)
+        return jnp.argmax(pi.logits, axis=-1).astype(jnp.int32)
+
+    return act
+
+
+def oracle_policy(policy_params, state, obs, key):
+    return jax.vmap(oracle_action)(state)
+
+
+def random_policy(policy_params, state, obs, key):
+    return jax.random.randint(key, state.step_count.shape, 0, jaxgrid.NUM_ACTIONS)
+
+
+# --- the episode loop ----------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=None)
+def _layouts_fn(env_params: jaxgrid.EnvParams):
+    return jax.jit(jax.vmap(jaxgrid.reset, in_axes=(0, None)), static_argnums=1)
+
+
+def eval_layouts(env_params: jaxgrid.EnvParams, keys: jax.Array):
+    """(states, first obs) of the eval episodes: generated once, shared by every policy evaluated."""
+    return _layouts_fn(env_params)(keys, env_params)
+
+
+@functools.lru_cache(maxsize=None)
+def _episodes_fn(policy, env_params: jaxgrid.EnvParams):
+    step = jax.vmap(jaxgrid.step, in_axes=(0, 0, 0, None))
+
+    @jax.jit
+    def run(policy_params, states, obs, key):
+        stacked = jax.vmap(W.stack_first)(obs)
+        n = states.step_count.shape[0]
+
+        def cond(c):
+            return (c[0] < env_params.max_steps) & jnp.any(c[3])
+
+        def body(c):
+            t, state, stacked, active, reward, length, key = c
+            key, k_act, k_env = jax.random.split(key, 3)
+            action = policy(policy_params, state, stacked, k_act)
+            state, obs, r, terminated, truncated, _ = step(jax.random.split(k_env, n), state, action, env_params)
+            stacked = jax.vmap(W.stack_push)(stacked, obs)
+            reward = reward + jnp.where(active, r, 0.0)
+            length = length + active.astype(jnp.int32)
+            active = active & ~(terminated | truncated)
+            return t + 1, state, stacked, active, reward, length, key
+
+        init = (0, states, stacked, jnp.ones(n, bool), jnp.zeros(n, jnp.float32), jnp.zeros(n, jnp.int32), key)
+        _, _, _, _, reward, length, _ = jax.lax.while_loop(cond, body, init)
+        return dict(reward=reward, length=length, mission_id=states.mission_id)
+
+    return run
+
+
+def run_episodes(policy, policy_params, env_params: jaxgrid.EnvParams, layouts, key: jax.Array) -> dict:
+    """Play each layout's episode to its end (or max_steps) with `policy` (a hashable function
+    (policy_params, states, stacked obs, key) -> actions). Returns (E,) NumPy arrays: reward,
+    length, mission_id. Compiled once per (policy, env params)."""
+    states, obs = layouts
+    return jax.device_get(_episodes_fn(policy, env_params)(policy_params, states, obs, key))
+
+
+# --- statistics ----------------------------------------------------------------------
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return centre - half, centre + half
+
+
+def summarize(result: dict) -> list[dict]:
+    """One row per subtask type present, then "overall" when there are several."""
+    reward, length = np.asarray(result["reward"], np.float64), np.asarray(result["length"])
+    kinds = MISSION_KIND[np.asarray(result["mission_id"])]
+    groups = [(KIND_NAMES[k], kinds == k) for k in range(len(KIND_NAMES)) if np.any(kinds == k)]
+    if len(groups) > 1:
+        groups.append(("overall", np.ones_like(kinds, bool)))
+    rows = []
+    for name, mask in groups:
+        r, n = reward[mask], int(mask.sum())
+        half = 1.96 * r.std(ddof=1) / math.sqrt(n) if n > 1 else float("nan")
+        wins = int((r > 0).sum())
+        lo, hi = wilson(wins, n)
+        rows.append(
+            dict(
+                subtask=name, episodes=n,
+                reward_x100=100 * r.mean(), reward_ci=[max(0.0, 100 * (r.mean() - half)), min(100.0, 100 * (r.mean() + half))],
+                success_pct=100 * wins / n, success_ci=[100 * lo, 100 * hi],
+                mean_length=float(length[mask].mean()),
+            )  # fmt: skip
+        )
+    return rows
+
+
+def format_table(rows: list[dict], header: str) -> str:
+    lines = [header, f"{'subtask':<12} {'episodes':>8}  {'reward x100 [95% CI]':<22} {'success % [95% CI]':<22} {'length':>6}"]
+    for r in rows:
+        rew = f"{r['reward_x100']:5.1f} [{r['reward_ci'][0]:5.1f}, {r['reward_ci'][1]:5.1f}]"
+        suc = f"{r['success_pct']:5.1f} [{r['success_ci'][0]:5.1f}, {r['success_ci'][1]:5.1f}]"
+        lines.append(f"{r['subtask']:<12} {r['episodes']:>8}  {rew:<22} {suc:<22} {r['mean_length']:6.1f}")
+    return "\n".join(lines)
+
+
+def load_model(path) -> tuple[ActorCritic, dict, ckpt.Checkpoint]:
+    """The network and parameters of a checkpoint (built from the config stored with it)."""
+    peek = ckpt.load(path)
+    try:
+        config = NetworkConfig.from_dict(peek.config["network"])
+    except (TypeError, ValueError) as e:
+        raise ckpt.CheckpointError(f"checkpoint at {peek.path} has an unreadable network config: {e}") from None
+    model, like = init_params(jax.random.key(0), config)
+    restored = ckpt.load(peek.path, params_like=like)
+    return model, restored.params, restored
+
+
+def evaluate(
+    policy: str, task: str, episodes: int = 1000, checkpoint=None, seed: int = EVAL_SEED,
+    env_params: jaxgrid.EnvParams | None = None,
+) -> dict:  # fmt: skip
+    """Run the episodes and return {"rows": summarize(...), "raw": per-episode arrays, ...}."""
+    env_params = env_params or jaxgrid.params_for_task(task)
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}; choose one of {', '.join(POLICIES)}")
+    if policy == "model":
+        if checkpoint is None:
+            raise ValueError("--policy model needs a checkpoint path")
+        model, params, restored = load_model(checkpoint)  # before any compiling: a bad path fails fast
+    layouts = eval_layouts(env_params, eval_keys(task, episodes, seed))
+    meta = dict(policy=policy, task=task, episodes=episodes, eval_seed=seed)
+    key = jax.random.key(seed)
+    if policy == "model":
+        table = jax.jit(lambda p: model.apply({"params": p}, method=ActorCritic.mission_table))(params)
+        result = run_episodes(model_policy(model.config), (params, table), env_params, layouts, key)
+        meta.update(checkpoint=str(restored.path), trained_env_steps=restored.meta["env_steps"],
+                    trained_task=restored.config.get("ppo", {}).get("task"))  # fmt: skip
+    elif policy == "oracle":
+        result = run_episodes(oracle_policy, None, env_params, layouts, key)
+    else:
+        result = run_episodes(random_policy, None, env_params, layouts, key)
+    return dict(meta, rows=summarize(result), raw={k: np.asarray(v).tolist() for k, v in result.items()})
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="train/evaluate.py", description="Evaluate an executor on fixed eval episodes.")
+    p.add_argument("checkpoint", nargs="?", default=None, help="run directory, its ckpt/ folder or a step directory")
+    p.add_argument("--task", choices=jaxgrid.TASKS, default=None, help="default: the task the checkpoint was trained on")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--policy", choices=POLICIES, default="model")
+    p.add_argument("--seed", type=int, default=EVAL_SEED, help="eval seed (keep the default to compare with reported numbers)")
+    p.add_argument("--rooms", default=None, help="room counts, e.g. 1 or 2,3,4 (default: the task's)")
+    p.add_argument("--json", default=None, metavar="PATH", help="also write the rows and per-episode results here")
+    args = p.parse_args(argv)
+    if args.episodes <= 0:
+        p.error("--episodes must be positive")
+    try:
+        task = args.task
+        if task is None:
+            if args.policy != "model" or args.checkpoint is None:
+                raise ValueError("--task is required unless a checkpoint says which task it was trained on")
+            task = ckpt.load(args.checkpoint).config.get("ppo", {}).get("task")
+            if task not in jaxgrid.TASKS:
+                raise ValueError(f"checkpoint {args.checkpoint} does not name its task; pass --task")
+        overrides = {} if args.rooms is None else {"room_counts": tuple(int(r) for r in args.rooms.split(","))}
+        env_params = jaxgrid.params_for_task(task, **overrides)
+        report = evaluate(args.policy, task, args.episodes, args.checkpoint, args.seed, env_params)
+    except (ckpt.CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    source = f" {report['checkpoint']} ({report['trained_env_steps']:,} env steps)" if args.policy == "model" else ""
+    header = f"policy {args.policy}{source}, task {task}, {args.episodes} episodes, eval seed {args.seed}"
+    print(format_table(report["rows"], header))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
