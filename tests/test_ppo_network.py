@@ -144,3 +144,17 @@ def test_gru_matches_pytorch_convention():
         n = np.tanh(gi[:, 8:] + r * gh[:, 8:])
         h = (1 - z) * n + z * h
     np.testing.assert_allclose(gru.apply({"params": p}, x), h, atol=1e-5)
+
+
+def test_gru_hand_written_gradient_matches_autodiff():
+    from train.network import _gru_scan, gru_recurrence
+
+    k = jax.random.split(jax.random.key(4), 3)
+    w_h = jax.random.normal(k[0], (8, 24)) * 0.3
+    b_h = jax.random.normal(k[1], (24,)) * 0.3
+    proj = jax.random.normal(k[2], (5, 3, 24))
+    loss = lambda f: lambda *a: (f(*a) ** 3).sum()  # noqa: E731
+    got = jax.grad(loss(gru_recurrence), argnums=(0, 1, 2))(w_h, b_h, proj)
+    want = jax.grad(loss(lambda *a: _gru_scan(*a)[0]), argnums=(0, 1, 2))(w_h, b_h, proj)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, atol=1e-5, rtol=1e-5)

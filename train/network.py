@@ -89,6 +89,59 @@ def dense(features: int, name: str | None = None) -> nn.Dense:
 # --- modules -------------------------------------------------------------------------
 
 
+def _gru_scan(w_h, b_h, projected):
+    """The recurrence over precomputed input projections (T, M, 3H) -> (final h, per-step residuals)."""
+    h_dim = w_h.shape[0]
+
+    def step(h, x):
+        hh = h @ w_h + b_h
+        r = jax.nn.sigmoid(x[:, :h_dim] + hh[:, :h_dim])
+        z = jax.nn.sigmoid(x[:, h_dim : 2 * h_dim] + hh[:, h_dim : 2 * h_dim])
+        hn = hh[:, 2 * h_dim :]
+        n = jnp.tanh(x[:, 2 * h_dim :] + r * hn)
+        return (1.0 - z) * n + z * h, (h, r, z, n, hn)
+
+    h0 = jnp.zeros((projected.shape[1], h_dim), projected.dtype)
+    # unrolled: the 32 small steps fuse (2-3x faster than a loop on XLA:CPU)
+    return jax.lax.scan(step, h0, projected, unroll=True)
+
+
+@jax.custom_vjp
+def gru_recurrence(w_h, b_h, projected):
+    """PyTorch's GRU recurrence: projected (T, M, 3H) = x_t W_i + b_i (gates r, z, n) -> final h (M, H).
+
+    A hand-written backward (cuDNN style): the reverse loop only propagates dh and stores the
+    gate gradients; the weight gradient is then one (H, T M) @ (T M, 3H) matmul, instead of
+    T small accumulations inside the loop (about 2x faster for the 55 x 32-token table)."""
+    return _gru_scan(w_h, b_h, projected)[0]
+
+
+def _gru_fwd(w_h, b_h, projected):
+    h, residuals = _gru_scan(w_h, b_h, projected)
+    return h, (w_h, residuals)
+
+
+def _gru_bwd(saved, dh):
+    w_h, (h_prev, r, z, n, hn) = saved
+
+    def step(dh, res):
+        hp, r, z, n, hn = res
+        da_n = dh * (1.0 - z) * (1.0 - n * n)
+        da_z = dh * (hp - n) * z * (1.0 - z)
+        da_r = da_n * hn * r * (1.0 - r)
+        d_hh = jnp.concatenate([da_r, da_z, da_n * r], axis=-1)
+        d_proj = jnp.concatenate([da_r, da_z, da_n], axis=-1)
+        return dh * z + d_hh @ w_h.T, (d_hh, d_proj)
+
+    _, (d_hh, d_proj) = jax.lax.scan(step, dh, (h_prev, r, z, n, hn), reverse=True)
+    t, m, h_dim = h_prev.shape
+    d_w_h = h_prev.reshape(t * m, h_dim).T @ d_hh.reshape(t * m, 3 * h_dim)
+    return d_w_h, d_hh.sum(axis=(0, 1)), d_proj
+
+
+gru_recurrence.defvjp(_gru_fwd, _gru_bwd)
+
+
 class MissionGRU(nn.Module):
     """PyTorch-convention GRU over a batch of sequences; returns the final hidden state.
 
@@ -107,41 +160,47 @@ class MissionGRU(nn.Module):
         w_h = self.param("w_h", init, (h_dim, 3 * h_dim))
         b_h = self.param("b_h", init, (3 * h_dim,))
         projected = jnp.swapaxes(inputs @ w_i + b_i, 0, 1)  # (L, M, 3H)
+        return gru_recurrence(w_h, b_h, projected)
 
-        def step(h, x):
-            hh = h @ w_h + b_h
-            r = jax.nn.sigmoid(x[:, :h_dim] + hh[:, :h_dim])
-            z = jax.nn.sigmoid(x[:, h_dim : 2 * h_dim] + hh[:, h_dim : 2 * h_dim])
-            n = jnp.tanh(x[:, 2 * h_dim :] + r * hh[:, 2 * h_dim :])
-            return (1.0 - z) * n + z * h, None
 
-        h0 = jnp.zeros((inputs.shape[0], h_dim), inputs.dtype)
-        h, _ = jax.lax.scan(step, h0, projected)
-        return h
+def _shift_matrix(width: int) -> np.ndarray:
+    """S[dy, y_in, y_out] = 1 where y_in = y_out + dy: places a 2-wide kernel along a row."""
+    s = np.zeros((2, width, width - 1), np.float32)
+    for dy in range(2):
+        s[dy, np.arange(width - 1) + dy, np.arange(width - 1)] = 1.0
+    return s
 
 
 class Conv2x2(nn.Module):
-    """A 2x2, stride-1, VALID convolution as patches @ kernel.
+    """A 2x2, stride-1, VALID convolution computed as one matmul per pair of input rows.
 
-    Same parameters as `nn.Conv(features, (2, 2))` (kernel (2, 2, in, out), bias), computed as
-    one matmul on the four shifted views: on XLA:CPU the native convolution's gradient
-    inside a `scan` (the minibatch loop) is ~15x slower than this."""
+    Same parameters as `nn.Conv(features, (2, 2))` (kernel (2, 2, in, out), bias). The kernel
+    is laid out along a row as a banded (2 * W * C, (W - 1) * out) matrix, and each output row
+    is [input row x, input row x + 1] @ that matrix. Why not XLA's convolution: on XLA:CPU its
+    gradient inside a `scan` (the minibatch loop) is ~15x slower; and why not im2col: the
+    row form reads contiguous (W * C)-wide slices instead of C-wide ones, ~25% faster for the
+    whole encoder here despite its extra zero multiplies (3.5x for the 7-wide first layer).
+    """
 
     features: int
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        c = x.shape[-1]
+        b, h, w, c = x.shape
         kernel = self.param("kernel", nn.initializers.orthogonal(math.sqrt(2)), (2, 2, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        h, w = x.shape[1] - 1, x.shape[2] - 1
-        patches = jnp.concatenate([x[:, i : i + h, j : j + w, :] for i in (0, 1) for j in (0, 1)], axis=-1)
-        return patches @ kernel.reshape(4 * c, self.features) + bias
+        band = jnp.einsum("abco,bvw->avcwo", kernel, _shift_matrix(w)).reshape(2 * w * c, (w - 1) * self.features)
+        rows = x.reshape(b, h, w * c)
+        pairs = jnp.concatenate([rows[:, :-1], rows[:, 1:]], axis=-1)  # (b, h - 1, 2 w c)
+        return (pairs @ band).reshape(b, h - 1, w - 1, self.features) + bias
 
 
 def max_pool_2x2(x: jax.Array) -> jax.Array:
-    b, h, w, c = x.shape
-    return x[:, : h // 2 * 2, : w // 2 * 2].reshape(b, h // 2, 2, w // 2, 2, c).max(axis=(2, 4))
+    """2x2 max pooling, stride 2 (floor), as the max of four strided views (a cheap gradient)."""
+    h, w = x.shape[1] // 2 * 2, x.shape[2] // 2 * 2
+    return jnp.maximum(
+        jnp.maximum(x[:, 0:h:2, 0:w:2], x[:, 0:h:2, 1:w:2]), jnp.maximum(x[:, 1:h:2, 0:w:2], x[:, 1:h:2, 1:w:2])
+    )
 
 
 class ImageEncoder(nn.Module):
