@@ -19,6 +19,7 @@ import pytest
 import jaxgrid
 from train import checkpoint as ckpt
 from train import evaluate as ev
+from train.network import init_params
 from train.ppo import PPOConfig, TrainingDiverged, _check_finite, train
 
 TINY = PPOConfig(
@@ -107,6 +108,20 @@ def test_evaluate_cli_on_the_checkpoint(run, tmp_path, capsys):
     assert data["task"] == "goto_goal" and data["episodes"] == 200 and len(data["raw"]["reward"]) == 200
     row = data["rows"][0]
     assert row["reward_ci"][0] <= row["reward_x100"] <= row["reward_ci"][1]
+
+
+def test_init_from_fine_tunes_the_checkpoint(run, tmp_path):
+    out, _, _ = run
+    lines = []
+    train(TINY, tmp_path / "ft", init_from=str(out), stop_after_updates=1, log=lines.append)
+    assert any(line.startswith("[goto_goal] initialised from") for line in lines), lines
+    tuned = ckpt.load(tmp_path / "ft")
+    assert tuned.meta["update"] == 1  # a fresh run: step count and optimiser start at zero
+    source = ckpt.load(out).params
+    fresh = init_params(jax.random.split(jax.random.key(TINY.seed), 3)[0])[1]
+    dist = lambda a, b: max(float(np.abs(np.asarray(x) - np.asarray(y)).max())  # noqa: E731
+                            for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert dist(tuned.params, source) < 0.1 < dist(tuned.params, fresh)
 
 
 def test_nonfinite_loss_names_the_update():

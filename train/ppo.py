@@ -16,10 +16,14 @@ What differs, for speed, and why it is sound (see `PPOConfig`): 1024 envs x 16 s
 short, but gamma = 0.81 and lambda = 0.945 give an effective GAE horizon of ~4 steps
 ((gamma lambda)^16 = 0.014), so 16-step segments with a bootstrapped tail lose almost
 nothing. Each epoch uses 4 minibatches of 4,096 instead of 64 of 256: on this CPU a
-gradient step costs about the same wall time per sample from 1k samples up, and the mission
-GRU costs a fixed ~1,400 samples' worth per step for the `all` task, so small minibatches
-would be several times slower; the price is 16 instead of 256 Adam steps per update,
-which the `--minibatches` and `--lr-init` flags can trade back.
+gradient step costs about the same per sample from 1k samples up, but the mission GRU
+(all 55 missions for `all`, fwd + bwd ~9 ms) is paid once per step, so 16 minibatches
+measured ~25% slower for `all` and no faster for one-mission tasks; the price is 16
+instead of 256 Adam steps per update, which `--minibatches` / `--lr-init` can trade back.
+
+Data parallel: `train` shards envs and minibatches over all devices (a 1-D mesh; params
+replicated). On a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=2 gives one device
+per core, which also lets XLA's single-threaded fusions run on both cores.
 
 The host loop (`train`) only logs, writes the CSV and plot, checks for non-finite losses
 and checkpoints; `make_update` returns the pure functions it drives.
@@ -143,6 +147,51 @@ def learning_rate(cfg: PPOConfig, update):
     """Linear from lr_init (first update) to lr_final (last update)."""
     frac = jnp.minimum(update / max(cfg.num_updates - 1, 1), 1.0)
     return cfg.lr_init + (cfg.lr_final - cfg.lr_init) * frac
+
+
+def gae(reward, value, terminated, truncated, boot_value, last_value, gamma: float, lam: float):
+    """Generalised advantage estimation over a (T, N) rollout, SB3's recursion.
+
+    A truncated (not terminated) step gets gamma * V(its final obs) added to its reward
+    (`boot_value` (N,): an env truncates at most once per rollout of <= max_steps steps);
+    every ended step cuts the recursion. `last_value` (N,) is V of the obs after the rollout.
+    Returns (advantages, returns = advantages + value), both (T, N).
+    """
+    boot = truncated & ~terminated
+    reward = reward + gamma * jnp.where(boot, boot_value[None], 0.0)
+    not_done = 1.0 - (terminated | truncated).astype(jnp.float32)
+
+    def step(carry, x):
+        adv, next_value = carry
+        r, v, nd = x
+        delta = r + gamma * next_value * nd - v
+        adv = delta + gamma * lam * nd * adv
+        return (adv, v), adv
+
+    _, advantages = jax.lax.scan(step, (jnp.zeros_like(last_value), last_value), (reward, value, not_done), reverse=True)
+    return advantages, advantages + value
+
+
+def ppo_loss(log_prob, entropy, value, old_log_prob, old_value, advantages, returns, cfg: PPOConfig):
+    """SB3's PPO loss on one minibatch -> (total, terms).
+
+    Advantages normalised over the minibatch (unbiased std, as torch's); clipped surrogate;
+    the value prediction clipped to old_value +- clip_vf with the MSE on the clipped
+    prediction only; entropy bonus. total = pg - ent_coef * entropy + vf_coef * v_loss.
+    """
+    ratio = jnp.exp(log_prob - old_log_prob)
+    adv = (advantages - advantages.mean()) / (advantages.std(ddof=1) + 1e-8)
+    pg_loss = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv).mean()
+    value_clipped = old_value + jnp.clip(value - old_value, -cfg.clip_vf, cfg.clip_vf)
+    v_loss = jnp.square(returns - value_clipped).mean()
+    entropy = entropy.mean()
+    total = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+    terms = dict(
+        pg_loss=pg_loss, v_loss=v_loss, entropy=entropy,
+        approx_kl=((ratio - 1) - jnp.log(ratio)).mean(),
+        clip_frac=(jnp.abs(ratio - 1) > cfg.clip_eps).mean(),
+    )  # fmt: skip
+    return total, terms
 
 
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
@@ -299,21 +348,9 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
 
         last_value = model.apply({"params": params}, env.obs, table, method=ActorCritic.value)
         boot_value = model.apply({"params": params}, boot_obs, table, method=ActorCritic.value)
-        boot = traj.truncated & ~traj.terminated
-        reward = traj.reward + cfg.gamma * jnp.where(boot, boot_value[None], 0.0)
-        not_done = 1.0 - (traj.terminated | traj.truncated).astype(jnp.float32)
-
-        def gae_step(carry, x):
-            gae, next_value = carry
-            r, v, nd = x
-            delta = r + cfg.gamma * next_value * nd - v
-            gae = delta + cfg.gamma * cfg.gae_lambda * nd * gae
-            return (gae, v), gae
-
-        _, advantages = jax.lax.scan(
-            gae_step, (jnp.zeros_like(last_value), last_value), (reward, traj.value, not_done), reverse=True
+        advantages, returns = gae(
+            traj.reward, traj.value, traj.terminated, traj.truncated, boot_value, last_value, cfg.gamma, cfg.gae_lambda
         )
-        returns = advantages + traj.value
 
         ended = (traj.terminated | traj.truncated).reshape(-1)
         recent_return, count = _push_recent(
@@ -337,20 +374,7 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
     def loss_fn(params, mb):
         obs, action, old_log_prob, old_value, adv, ret = mb
         pi, value = model.apply({"params": params}, obs, mission_table(params))
-        log_prob = pi.log_prob(action)
-        ratio = jnp.exp(log_prob - old_log_prob)
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        pg_loss = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv).mean()
-        value_clipped = old_value + jnp.clip(value - old_value, -cfg.clip_vf, cfg.clip_vf)
-        v_loss = jnp.square(ret - value_clipped).mean()
-        entropy = pi.entropy().mean()
-        total = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
-        aux = dict(
-            pg_loss=pg_loss, v_loss=v_loss, entropy=entropy,
-            approx_kl=((ratio - 1) - jnp.log(ratio)).mean(),
-            clip_frac=(jnp.abs(ratio - 1) > cfg.clip_eps).mean(),
-        )  # fmt: skip
-        return total, aux
+        return ppo_loss(pi.log_prob(action), pi.entropy(), value, old_log_prob, old_value, adv, ret, cfg)
 
     def learn(runner: Runner, traj: Transition, advantages, returns):
         """num_epochs x num_minibatches Adam steps on the flattened rollout."""
@@ -507,20 +531,21 @@ def plot_curve(csv_path: Path, png_path: Path, title: str):
         return
     col = lambda k: np.array([float(r[k]) for r in rows])  # noqa: E731
     steps = col("env_steps")
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (a, b, c) = plt.subplots(1, 3, figsize=(15, 4))
     a.plot(steps, 100 * col("mean_return"), label="mean reward x100")
     a.plot(steps, 100 * col("success"), label="success %", alpha=0.6)
-    a.set_xlabel("env steps")
     a.set_ylim(0, 100)
-    a.set_title(f"{title}: last {RECENT} episodes")
-    a.legend()
-    a.grid(alpha=0.3)
-    for k in ("pg_loss", "v_loss", "entropy", "approx_kl"):
-        b.plot(steps, col(k), label=k)
-    b.set_xlabel("env steps")
-    b.set_title("losses")
-    b.legend()
-    b.grid(alpha=0.3)
+    a.set_title(f"{title}: last {RECENT} training episodes")
+    b.plot(steps, col("entropy"), label="entropy")
+    b.plot(steps, col("explained_var"), label="explained variance")
+    b.set_title("policy entropy, value fit")
+    for k in ("pg_loss", "v_loss", "approx_kl"):
+        c.plot(steps, col(k), label=k)
+    c.set_title("losses")
+    for ax in (a, b, c):
+        ax.set_xlabel("env steps")
+        ax.legend()
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     tmp = png_path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=90)
