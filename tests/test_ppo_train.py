@@ -59,8 +59,9 @@ def test_run_writes_curve_plot_and_checkpoint(run):
     assert int(rows[-1]["env_steps"]) == done * TINY.batch_size == metrics["env_steps"]
     assert all(np.isfinite(float(r["total_loss"])) for r in rows)
     # the progress line names steps, speed, the running return and the loss terms
-    progress = [line for line in lines if "steps/s" in line]
-    assert progress and all(k in progress[-1] for k in ("return100", "pg", "vf", "ent", "kl"))
+    progress = [line for line in lines if "return100" in line]
+    assert "compiling" in progress[0] and "steps/s" in progress[-1]
+    assert all(k in progress[-1] for k in ("steps", "return100", "pg", "vf", "ent", "kl"))
     step_dir = ckpt.latest_step_dir(out)
     assert step_dir.name == str(done * TINY.batch_size)
     saved = ckpt.load(out)

@@ -556,7 +556,8 @@ def plot_curve(csv_path: Path, png_path: Path, title: str):
 def _progress_line(cfg, m, i, env_steps, sps) -> str:
     return (
         f"[{cfg.task}] update {int(m['update'][i])}/{cfg.num_updates} steps {env_steps:,} "
-        f"({100 * env_steps / (cfg.num_updates * cfg.batch_size):.1f}%) {sps:,.0f} steps/s | "
+        f"({100 * env_steps / (cfg.num_updates * cfg.batch_size):.1f}%) "
+        f"{'compiling' if sps is None else f'{sps:,.0f} steps/s'} | "
         f"return100 {m['mean_return'][i]:.3f} success100 {m['success'][i]:.2f} len {m['mean_length'][i]:.1f} | "
         f"loss {m['total_loss'][i]:.4f} pg {m['pg_loss'][i]:.4f} vf {m['v_loss'][i]:.4f} "
         f"ent {m['entropy'][i]:.3f} kl {m['approx_kl'][i]:.4f} clip {m['clip_frac'][i]:.3f} lr {m['lr'][i]:.2e}"
@@ -665,13 +666,14 @@ def train(
             _check_finite(metrics, done_updates, cfg)
             if done_updates > start_update:  # the first call includes compilation
                 timed_steps, timed_s = timed_steps + n * cfg.batch_size, timed_s + dt
-            sps = timed_steps / timed_s if timed_s > 0 else n * cfg.batch_size / dt
+            sps = timed_steps / timed_s if timed_s > 0 else None  # the first call includes compilation
             now = time.perf_counter()
             metrics["update"] = np.arange(done_updates + 1, done_updates + n + 1)
             for i in range(n):
                 u = done_updates + i + 1
                 row = {k: float(metrics[k][i]) for k in CSV_FIELDS if k in metrics}
-                row.update(update=u, env_steps=u * cfg.batch_size, wall_s=round(wall0 + now - t_start, 2), steps_per_s=round(sps))
+                row.update(update=u, env_steps=u * cfg.batch_size, wall_s=round(wall0 + now - t_start, 2),
+                           steps_per_s=round(sps if sps is not None else n * cfg.batch_size / dt))
                 writer.writerow(row)
             csv_file.flush()
             done_updates += n
@@ -758,7 +760,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--init-from", default=None, metavar="CKPT", help="start from these parameters (fine-tuning)")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--out", default=None, help="run directory (default runs/<task>-s<seed>)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last checkpoint, with its saved config; only --steps may "
+                        "change (a longer run: the lr schedule is recomputed over the new total)")
     p.add_argument("--lr-init", type=float, default=d.lr_init)
     p.add_argument("--lr-final", type=float, default=d.lr_final)
     p.add_argument("--num-envs", type=int, default=d.num_envs)
