@@ -1,0 +1,535 @@
+"""Planner + executor vs end-to-end PPO on complex missions: the paper's Tables 10 and 11, with failure attribution.
+
+    python benchmarks/hierarchical.py --episodes 50                     # the default rows, a few minutes
+    python benchmarks/hierarchical.py                                   # 1000 episodes (the issue's size)
+    python benchmarks/hierarchical.py --planner symbolic --executor oracle,all=runs/all --episodes 100
+    python benchmarks/hierarchical.py --planner free,grammar,verified --model Qwen3-4B-Q4_K_M.gguf --json out.json
+
+Every row plays the same fixed-seed complex episodes (2-4 rooms, doors locked with p=0.5, keys
+boxed with p=0.5: `jaxgrid.params_for_task("complex")`, keys from `train/evaluate.py`'s eval
+seed; episode i is the same whatever --episodes is). A row is a planner x an executor under the
+hierarchical loop of `train/hierarchy.py` (plan once per episode, `done` switches subtask,
+replan on the current scene when the plan runs out, 121 steps for everything), or the
+end-to-end `complex` executor alone on the mission (the paper's "No Language Model").
+
+Planners: `free`, `grammar`, `verified` (the embedded SmolLM2 GGUF through planner/llama.py;
+`--model PATH` adds the same modes for a user GGUF), `symbolic` (the exact shortest plan).
+Executors: `all`, `distilled`, `complex` (checkpoints; `NAME=PATH` overrides the default
+checkpoints/NAME; a missing checkpoint skips its rows with a note), `oracle` (the BFS expert of
+train/oracle.py on the true state: a perfect executor). The default rows are the paper's table
+and its ceilings: {verified, symbolic} x {all, distilled, oracle}, and complex end-to-end.
+
+Output: Table 10 (mean reward x 100 and success rate with 95% intervals, the paper's numbers
+beside), Table 11 (the first 10 episodes), failure attribution per row (invalid plan,
+valid-but-wrong plan, executor failure on subtask k by type, timeout), plan paths and timings.
+--json PATH: one record per row. --out DIR (default out/hierarchical): episodes.csv and
+episodes.json (every episode: seed, plans, subtask outcomes, reward, attribution) and GIFs
+(per row: one success and one failure of each kind, the current subtask on every frame).
+
+Plans of the first round depend only on the scene, so each planner plans each episode once and
+its rows share the plans; LLM plans are also cached on disk by scene (planner/cache.py;
+--no-cache to decode every plan). plan_s counts the planner's own time for the plans a row
+used; plan_wall_s the time spent calling it in this run; exec_s the jitted executor loop
+(compilation apart, compile_s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import json
+import os
+import platform
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxgrid  # noqa: E402
+from jaxgrid.constants import DONE  # noqa: E402
+from planner.symbolic import SymbolicPlanner  # noqa: E402
+from planner.verify import verify  # noqa: E402
+from train import evaluate as ev  # noqa: E402
+from train.hierarchy import ATTRIBUTIONS, EXECUTOR, TIMEOUT_FAIL, Executor, LoopConfig, replay, run_hierarchical  # noqa: E402
+
+PLANNERS = ("free", "grammar", "verified", "symbolic")
+LLM_MODES = ("free", "grammar", "verified")
+EXECUTORS = ("all", "distilled", "complex", "oracle")
+CHECKPOINT_DEFAULTS = {"all": "checkpoints/all", "distilled": "checkpoints/distilled", "complex": "checkpoints/complex"}
+DEFAULT_PLANNERS = "verified,symbolic"
+DEFAULT_EXECUTORS = "all,distilled,complex,oracle"
+TASK = "complex"
+
+# SPEC Part B 8: Table 10 (mean reward x 100; likely 10-episode means) and Table 11 (the first 10 episodes).
+PAPER_TABLE_10 = {"all": ("PPO", 33), "distilled": ("Distilled PPO", 55), "complex": ("No Language Model", 43)}
+PAPER_TABLE_11 = (
+    ("No Language Model (paper)", (0, 0.95537, 0, 0, 0.72479, 0.82893, 0, 0.86612, 0, 0.95537)),
+    ("Distilled PPO (paper)", (0.73223, 0.94793, 0.72479, 0, 0.75634, 0.75233, 0.57603, 0, 0, 0.96281)),
+    ("PPO (paper README)", (0, 0.94864, 0, 0, 0.71276, 0.73223, 0, 0, 0, 0.94360)),
+    ("MoE (paper README)", (0.74711, 0.94694, 0.72378, 0, 0.71574, 0.72143, 0, 0.87413, 0, 0.95188)),
+)
+
+
+class UsageError(Exception):
+    pass
+
+
+# --- configuration -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    mode: str  # free | grammar | verified | symbolic
+    model: str | None = None  # GGUF path (None = the embedded model)
+
+    @property
+    def label(self) -> str:
+        if self.mode == "symbolic":
+            return "symbolic"
+        name = "smollm2" if self.model is None else Path(self.model).stem
+        return f"{name} {self.mode}"
+
+
+@dataclass
+class Row:
+    planner: PlannerSpec | None  # None: end-to-end
+    executor: str
+    label: str
+    record: dict = field(default_factory=dict)
+    logs: list = field(default_factory=list)
+
+
+def parse_executors(text: str) -> dict[str, str | None]:
+    """'all,distilled=PATH,oracle' -> {name: checkpoint path (None for oracle)}."""
+    out = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, _, path = item.partition("=")
+        if name not in EXECUTORS:
+            raise UsageError(f"unknown executor {name!r}; choose from {', '.join(EXECUTORS)} (NAME=PATH for a checkpoint)")
+        if name == "oracle" and path:
+            raise UsageError("the oracle executor takes no checkpoint")
+        out[name] = None if name == "oracle" else (path or CHECKPOINT_DEFAULTS[name])
+    if not out:
+        raise UsageError("--executor names no executor")
+    return out
+
+
+def parse_planners(text: str, models: list[str]) -> list[PlannerSpec]:
+    modes = [part.strip() for part in text.split(",") if part.strip()]
+    bad = [m for m in modes if m not in PLANNERS]
+    if bad:
+        raise UsageError(f"unknown planner {bad[0]!r}; choose from {', '.join(PLANNERS)}")
+    specs = [PlannerSpec(m) for m in dict.fromkeys(modes)]
+    llm = [m for m in dict.fromkeys(modes) if m in LLM_MODES] or ["verified"]
+    for model in models:
+        specs += [PlannerSpec(m, model) for m in llm]
+    return specs
+
+
+def row_label(planner: PlannerSpec | None, executor: str) -> str:
+    if planner is None:
+        return "complex end-to-end"
+    return f"{planner.label} + {executor}"
+
+
+def slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
+
+
+# --- building planners and executors -----------------------------------------------------
+
+
+def make_planners(specs: list[PlannerSpec], args) -> dict[PlannerSpec, object]:
+    """Each spec's planner, or the reason it cannot run (a string). One loaded model per GGUF file."""
+    out, loaded = {}, {}
+    for spec in specs:
+        if spec.mode == "symbolic":
+            out[spec] = SymbolicPlanner()
+            continue
+        if spec.model not in loaded:
+            try:
+                loaded[spec.model] = load_llm(spec.model, args)
+            except Exception as err:  # a model that cannot load skips its rows; the others still run
+                loaded[spec.model] = f"{type(err).__name__}: {err}"
+        base = loaded[spec.model]
+        if isinstance(base, str):
+            out[spec] = base
+            continue
+        from planner.decoding import DecodeConfig
+
+        steps = "none" if spec.mode == "free" else args.grammar_steps
+        out[spec] = base.with_decode(DecodeConfig(mode=spec.mode, grammar_steps=steps, repairs=args.repairs))
+    return out
+
+
+def load_llm(model: str | None, args):
+    from planner.cache import PlanCache
+    from planner.llama import LlamaConfig, LlamaCppPlanner
+
+    cache = None if args.no_cache else PlanCache(args.cache_dir)
+    planner = LlamaCppPlanner(LlamaConfig(model=model, n_threads=args.threads, decoder=args.decoder), cache=cache)
+    planner.warm_up()
+    print(f"# planner model {planner.model_path.name}: load {planner.load_s:.2f} s, warm-up {planner.warm_s:.2f} s, "
+          f"decoder {args.decoder}, {args.threads} thread(s)", flush=True)  # fmt: skip
+    return planner
+
+
+def make_executor(name: str, path: str | None):
+    """(Executor, metadata) or (None, reason) when the checkpoint cannot be loaded."""
+    if name == "oracle":
+        return Executor("oracle", ev.oracle_policy), dict(checkpoint=None)
+    try:
+        model, params, restored = ev.load_model(path)
+    except ev.ckpt.CheckpointError as err:
+        return None, f"skipped: {err}"
+    table = jax.jit(lambda p: model.apply({"params": p}, method=ev.ActorCritic.mission_table))(params)
+    meta = dict(checkpoint=str(restored.path), trained_env_steps=restored.meta.get("env_steps"),
+                trained_task=restored.config.get("ppo", {}).get("task"))  # fmt: skip
+    return Executor(name, ev.model_policy(model.config), (params, table)), meta
+
+
+# --- one row -------------------------------------------------------------------------------
+
+
+def paper_comparable(row: Row) -> bool:
+    """The paper's rows are an LLM planner + the all / distilled executor, and the end-to-end model."""
+    if row.planner is None:
+        return row.executor == "complex"
+    return row.planner.mode in LLM_MODES and row.executor in ("all", "distilled")
+
+
+def row_record(row: Row, logs, timing, meta: dict, args) -> dict:
+    rewards = np.array([log.reward for log in logs], np.float64)
+    lengths = np.array([log.steps for log in logs])
+    summary = ev.summarize(dict(reward=rewards, length=lengths, mission_id=np.full(len(logs), jaxgrid.mission_id("go to goal"))))[0]
+    failures = collections.Counter(log.attribution for log in logs if log.attribution)
+    by_kind = {cat: collections.Counter(log.failed_kind for log in logs if log.attribution == cat) for cat in (EXECUTOR, TIMEOUT_FAIL)}
+    by_subtask = collections.Counter(f"{log.failed_subtask}:{log.failed_kind}" for log in logs if log.attribution == EXECUTOR)
+    first_plans = [log.plans[0] for log in logs if log.plans]
+    all_plans = [plan for log in logs for plan in log.plans]
+    paper = PAPER_TABLE_10.get(row.executor) if paper_comparable(row) else None
+    record = dict(
+        row=row.label,
+        planner=row.planner.label if row.planner else None,
+        planner_mode=row.planner.mode if row.planner else None,
+        planner_model=(row.planner.model or "embedded") if row.planner and row.planner.mode != "symbolic" else None,
+        decoder=args.decoder if row.planner and row.planner.mode != "symbolic" else None,
+        grammar_steps=args.grammar_steps if row.planner and row.planner.mode in ("grammar", "verified") else None,
+        executor=row.executor,
+        **meta,
+        episodes=len(logs),
+        eval_seed=args.seed,
+        max_replans=args.max_replans if row.planner else 0,
+        reset_stack=bool(args.reset_stack),
+        mean_reward_x100=summary["reward_x100"],
+        mean_reward_x100_ci95=summary["reward_ci"],
+        success_rate=summary["success_pct"] / 100,
+        success_rate_ci95=[v / 100 for v in summary["success_ci"]],
+        mean_steps=summary["mean_length"],
+        paper_name=paper[0] if paper else None,
+        paper_mean_reward_x100=paper[1] if paper else None,
+        failed=int(sum(failures.values())),
+        failures={cat: failures.get(cat, 0) for cat in ATTRIBUTIONS},
+        executor_failures_by_kind=dict(sorted(by_kind[EXECUTOR].items())),
+        timeouts_by_kind=dict(sorted(by_kind[TIMEOUT_FAIL].items())),
+        executor_failures_by_subtask=dict(sorted(by_subtask.items())),
+        first_plan_paths=dict(sorted(collections.Counter(p.path for p in first_plans).items())),
+        first_plans_valid=sum(p.valid for p in first_plans),
+        first_plans_valid_true=sum(p.valid_true for p in first_plans),
+        planner_calls=len(all_plans),
+        replans=len(all_plans) - len(first_plans),
+        plan_s=float(sum(p.latency_s for p in all_plans)),
+        plan_latency_mean_s=float(np.mean([p.latency_s for p in all_plans])) if all_plans else None,
+        plan_wall_s=timing.plan_wall_s,
+        plans_from_cache=sum(p.cached for p in all_plans),
+        exec_s=timing.exec_s,
+        compile_s=timing.compile_s,
+        segments=timing.segments,
+        first10_rewards=[float(r) for r in rewards[:10]],
+    )
+    return record
+
+
+def run_row(row: Row, executor: Executor, meta: dict, planner, layouts, memo: dict | None, args) -> dict:
+    env_params = jaxgrid.params_for_task(TASK)
+    config = LoopConfig(max_replans=args.max_replans, reset_stack=args.reset_stack)
+    key = jax.random.key(args.seed)
+    logs, timing = run_hierarchical(executor, planner, verify, env_params, layouts, key, config, memo=memo)
+    row.logs = logs
+    row.record = row_record(row, logs, timing, meta, args)
+    return row.record
+
+
+# --- output --------------------------------------------------------------------------------
+
+
+def _ci(values, scale=1.0, fmt="5.1f") -> str:
+    return f"[{values[0] * scale:{fmt}}, {values[1] * scale:{fmt}}]"
+
+
+def format_table_10(records: list[dict], episodes: int, seed: int) -> str:
+    lines = [
+        f"Table 10: complex missions (2-4 rooms, locked doors p=0.5, boxed keys p=0.5), {episodes} episodes, eval seed {seed}",
+        f"{'row':34} {'reward x100 [95% CI]':22} {'success % [95% CI]':22} {'paper':>14} {'steps':>6} {'plan_s':>8} {'exec_s':>7} {'compile_s':>9}",
+    ]  # fmt: skip
+    for r in records:
+        if r.get("skipped"):
+            lines.append(f"{r['row']:34} {r['reason']}")
+            continue
+        reward = f"{r['mean_reward_x100']:5.1f} {_ci(r['mean_reward_x100_ci95'])}"
+        success = f"{r['success_rate'] * 100:5.1f} {_ci(r['success_rate_ci95'], 100)}"
+        paper = f"{r['paper_mean_reward_x100']} ({r['paper_name']})" if r["paper_name"] else "-"
+        plan = f"{r['plan_s']:8.2f}" if r["planner"] else f"{'-':>8}"
+        lines.append(f"{r['row']:34} {reward:22} {success:22} {paper:>14} {r['mean_steps']:6.1f} {plan} {r['exec_s']:7.2f} "
+                     f"{r['compile_s']:9.1f}")  # fmt: skip
+    lines.append("paper = the paper's Table 10 (qwen3:30b planner, likely a mean over 10 episodes: Table 11).")
+    return "\n".join(lines)
+
+
+def format_table_11(records: list[dict]) -> str:
+    n = max([len(r["first10_rewards"]) for r in records if not r.get("skipped")] + [0])
+    lines = ["Table 11: reward of each of the first 10 episodes",
+             f"{'row':34} " + " ".join(f"{i + 1:>5}" for i in range(10)) + "   mean"]  # fmt: skip
+    for name, values in PAPER_TABLE_11:
+        lines.append(f"{name:34} " + " ".join(f"{v:5.3f}" for v in values) + f"  {np.mean(values):5.3f}")
+    for r in records:
+        if r.get("skipped") or not n:
+            continue
+        values = r["first10_rewards"]
+        lines.append(f"{r['row']:34} " + " ".join(f"{v:5.3f}" for v in values) + f"  {np.mean(values):5.3f}")
+    return "\n".join(lines)
+
+
+def format_attribution(records: list[dict]) -> str:
+    lines = ["Failure attribution (first fault of every failed episode)",
+             f"{'row':34} {'failed':>6} {'invalid':>7} {'wrong':>6} {'executor':>8} {'timeout':>7}  executor failures by subtask "
+             f"(number:type), timeouts by type; first-plan paths"]  # fmt: skip
+    for r in records:
+        if r.get("skipped"):
+            continue
+        f = r["failures"]
+        detail = ", ".join(f"#{k} {v}" for k, v in r["executor_failures_by_subtask"].items()) or "-"
+        timeouts = ", ".join(f"{k} {v}" for k, v in r["timeouts_by_kind"].items()) or "-"
+        paths = ", ".join(f"{k} {v}" for k, v in r["first_plan_paths"].items()) or "-"
+        extra = f"; unattributed {f['unattributed']}" if f["unattributed"] else ""
+        lines.append(f"{r['row']:34} {r['failed']:6d} {f['invalid_plan']:7d} {f['valid_but_wrong_plan']:6d} "
+                     f"{f['executor_failure']:8d} {f['timeout']:7d}  exec: {detail}; timeout: {timeouts}; plans: {paths}{extra}")  # fmt: skip
+    return "\n".join(lines)
+
+
+def episode_rows(rows: list[Row], seed: int) -> list[dict]:
+    out = []
+    for row in rows:
+        for log in row.logs:
+            rec = log.record()
+            out.append(dict(row=row.label, planner=row.planner.label if row.planner else None, executor=row.executor,
+                            eval_seed=seed, **rec))  # fmt: skip
+    return out
+
+
+def write_csv(path: Path, episodes: list[dict]) -> None:
+    fields = ["row", "planner", "executor", "episode", "eval_seed", "reward", "success", "steps", "end", "attribution",
+              "failed_subtask", "failed_kind", "plans", "first_plan", "first_plan_path", "first_plan_valid",
+              "first_plan_valid_true", "subtasks"]  # fmt: skip
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields)
+        writer.writeheader()
+        for e in episodes:
+            first = e["plans"][0] if e["plans"] else None
+            writer.writerow(dict(
+                row=e["row"], planner=e["planner"], executor=e["executor"], episode=e["episode"], eval_seed=e["eval_seed"],
+                reward=f"{e['reward']:.5f}", success=int(e["success"]), steps=e["steps"], end=e["end"],
+                attribution=e["attribution"] or "", failed_subtask=e["failed_subtask"] or "", failed_kind=e["failed_kind"] or "",
+                plans=len(e["plans"]),
+                first_plan="; ".join(first["steps"]) if first and first["steps"] else "",
+                first_plan_path=first["path"] if first else "", first_plan_valid=int(first["valid"]) if first else "",
+                first_plan_valid_true=int(first["valid_true"]) if first else "",
+                subtasks="; ".join(f"{s['subtask']}={s['outcome']}@{s['step']}" for s in e["subtasks"]),
+            ))  # fmt: skip
+
+
+def gif_choices(logs) -> list[tuple[str, object]]:
+    """One success and the first failure of each attribution category."""
+    chosen, seen = [], set()
+    for log in logs:
+        kind = "success" if log.success else log.attribution
+        if kind not in seen:
+            seen.add(kind)
+            chosen.append((kind, log))
+    return chosen
+
+
+def subtask_labels(log) -> list[str]:
+    """The caption note for each handed-over subtask, in the order the loop handed them over."""
+    labels = []
+    if not log.plans:
+        return [f"end-to-end: {jaxgrid.MISSIONS[log.missions[0]]}"] if log.missions else []
+    for p, plan in enumerate(log.plans):
+        steps = plan.steps or ()
+        for j in range(len(steps)):
+            labels.append(f"subtask {j + 1}/{len(steps)} of plan {p + 1} ({plan.path})")
+    return labels
+
+
+def write_gif(path: Path, state, log, env_params, tile: int = 24) -> None:
+    import imageio.v3 as iio
+    from jaxgrid.render import CAPTION_BG, episode_caption, render
+
+    labels = subtask_labels(log)
+    frames, switches, total = [], 0, 0.0
+    prev = DONE
+    mission = jaxgrid.MISSIONS[int(state.mission_id)]
+    for state, action, reward in replay(state, log, env_params):
+        if action is not None:
+            switches += prev == DONE
+            prev = action
+            total += reward
+        note = labels[max(switches - 1, 0)] if labels else "no plan"
+        if action is not None and len(frames) == len(log.actions):
+            note = f"episode over: {log.end}, reward {total:.2f}" + (f", {log.attribution}" if log.attribution else "")
+            if log.failed_subtask:
+                note += f" on subtask {log.failed_subtask} ({log.failed_kind})"
+        caption = episode_caption(state, env_params, action=action, reward=reward, mission=mission, note=note)
+        frames.append(render(state, env_params, tile=tile, caption=caption))
+    if abs(total - log.reward) > 1e-6:
+        raise RuntimeError(f"replay of episode {log.episode} gave reward {total}, the loop {log.reward}")
+    height = max(f.shape[0] for f in frames)
+    movie = np.empty((len(frames), height, frames[0].shape[1], 3), np.uint8)
+    movie[:] = CAPTION_BG
+    for i, frame in enumerate(frames):
+        movie[i, : frame.shape[0]] = frame
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, movie, duration=[150] * (len(frames) - 1) + [1500], loop=0)
+
+
+def write_outputs(out: Path, rows: list[Row], layouts, args) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    episodes = episode_rows(rows, args.seed)
+    write_csv(out / "episodes.csv", episodes)
+    (out / "episodes.json").write_text(json.dumps(episodes) + "\n")
+    written = [out / "episodes.csv", out / "episodes.json"]
+    if args.no_gif:
+        return written
+    states = jax.device_get(layouts[0])
+    env_params = jaxgrid.params_for_task(TASK)
+    for row in rows:
+        for kind, log in gif_choices(row.logs):
+            path = out / "gifs" / slug(row.label) / f"ep{log.episode:04d}_{kind}.gif"
+            write_gif(path, jax.tree.map(lambda a: a[log.episode], states), log, env_params)
+            written.append(path)
+    return written
+
+
+# --- main ----------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="benchmarks/hierarchical.py", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])  # fmt: skip
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--planner", default=DEFAULT_PLANNERS, help=f"comma list of {', '.join(PLANNERS)} (default {DEFAULT_PLANNERS})")
+    p.add_argument("--executor", default=DEFAULT_EXECUTORS,
+                   help=f"comma list of {', '.join(EXECUTORS)}, NAME=PATH for a checkpoint (default {DEFAULT_EXECUTORS})")
+    p.add_argument("--model", action="append", default=[], metavar="PATH",
+                   help="a user GGUF file: adds its rows for the LLM modes in --planner (verified if none); repeatable")
+    p.add_argument("--seed", type=int, default=ev.EVAL_SEED, help="eval seed (default: train/evaluate.py's)")
+    p.add_argument("--out", type=Path, default=Path("out/hierarchical"), help="per-episode CSV/JSON and GIFs")
+    p.add_argument("--json", type=Path, default=None, metavar="PATH", help="one record per table row")
+    p.add_argument("--max-replans", type=int, default=2, help="planner calls after the first per episode (default 2)")
+    p.add_argument("--reset-stack", action="store_true", help="zero the executor's frame stack at every new subtask")
+    p.add_argument("--decoder", default="choices", choices=("choices", "gbnf"),
+                   help="constrained decoder: token-trie choices (default, fast) or llama.cpp's GBNF sampler")
+    p.add_argument("--grammar-steps", default="valid", choices=("present", "useful", "valid"),
+                   help="what the grammar allows before the mission (grammar and verified modes; default valid)")
+    p.add_argument("--repairs", type=int, default=2, help="back-prompts after an invalid plan (verified mode)")
+    p.add_argument("--threads", type=int, default=1, help="llama.cpp threads")
+    p.add_argument("--cache-dir", default=None, help="plan cache directory (default ~/.cache/jaxgrid-planner/plans)")
+    p.add_argument("--no-cache", action="store_true", help="decode every LLM plan (no disk cache)")
+    p.add_argument("--no-gif", action="store_true", help="skip the GIFs")
+    return p
+
+
+def plan_rows(planners: list[PlannerSpec], executors: dict) -> list[Row]:
+    rows = []
+    for name in executors:
+        if name == "complex":
+            rows.append(Row(None, name, row_label(None, name)))
+            continue
+        rows += [Row(spec, name, row_label(spec, name)) for spec in planners]
+    return rows
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.episodes <= 0:
+            raise UsageError("--episodes must be positive")
+        if args.max_replans < 0 or args.repairs < 0 or args.threads < 1:
+            raise UsageError("--max-replans and --repairs must be >= 0, --threads >= 1")
+        executors = parse_executors(args.executor)
+        specs = parse_planners(args.planner, args.model)
+    except UsageError as err:
+        print(f"benchmarks/hierarchical.py: error: {err}", file=sys.stderr)
+        return 2
+    rows = plan_rows(specs, executors)
+    print(f"# hierarchical benchmark on {platform.node()} ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}), "
+          f"jax {jax.__version__} {jax.default_backend()}; {args.episodes} episodes, eval seed {args.seed}", flush=True)  # fmt: skip
+
+    loaded = {name: make_executor(name, path) for name, path in executors.items()}
+    for name, (executor, meta) in loaded.items():
+        if executor is None:
+            print(f"# executor {name}: {meta}", flush=True)
+    needed = {row.planner for row in rows if row.planner is not None and loaded[row.executor][0] is not None}
+    planners = make_planners([s for s in specs if s in needed], args)
+    for spec, planner in planners.items():
+        if isinstance(planner, str):
+            print(f"# planner {spec.label}: skipped: {planner}", flush=True)
+
+    env_params = jaxgrid.params_for_task(TASK)
+    layouts = ev.eval_layouts(env_params, ev.eval_keys(TASK, args.episodes, args.seed))
+    memos = {spec: {} for spec in specs}
+    records, done_rows = [], []
+    for row in rows:
+        executor, meta = loaded[row.executor]
+        planner = planners.get(row.planner) if row.planner else None
+        reason = meta if executor is None else (f"skipped: planner unavailable: {planner}" if isinstance(planner, str) else None)
+        if reason:
+            records.append(dict(row=row.label, planner=row.planner.label if row.planner else None, executor=row.executor,
+                                skipped=True, reason=reason))  # fmt: skip
+            continue
+        start = time.perf_counter()
+        record = run_row(row, executor, meta, planner, layouts, memos.get(row.planner), args)
+        records.append(record)
+        done_rows.append(row)
+        print(f"# {row.label}: reward x100 {record['mean_reward_x100']:.1f}, success {record['success_rate'] * 100:.1f}% "
+              f"({time.perf_counter() - start:.1f} s: plan {record['plan_wall_s']:.1f}, exec {record['exec_s']:.1f}, "
+              f"compile {record['compile_s']:.1f})", flush=True)  # fmt: skip
+
+    print()
+    print(format_table_10(records, args.episodes, args.seed))
+    print()
+    print(format_table_11(records))
+    print()
+    print(format_attribution(records))
+    if done_rows:
+        written = write_outputs(args.out, done_rows, layouts, args)
+        gifs = sum(p.suffix == ".gif" for p in written)
+        print(f"\n# wrote {args.out}/episodes.csv, episodes.json and {gifs} GIFs under {args.out}/gifs")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(records, indent=1) + "\n")
+        print(f"# wrote {len(records)} records to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
