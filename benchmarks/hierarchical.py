@@ -295,16 +295,16 @@ def format_table_10(records: list[dict], episodes: int, seed: int) -> str:
 
 
 def format_table_11(records: list[dict]) -> str:
-    n = max([len(r["first10_rewards"]) for r in records if not r.get("skipped")] + [0])
     lines = ["Table 11: reward of each of the first 10 episodes",
              f"{'row':34} " + " ".join(f"{i + 1:>5}" for i in range(10)) + "   mean"]  # fmt: skip
     for name, values in PAPER_TABLE_11:
         lines.append(f"{name:34} " + " ".join(f"{v:5.3f}" for v in values) + f"  {np.mean(values):5.3f}")
     for r in records:
-        if r.get("skipped") or not n:
+        if r.get("skipped"):
             continue
         values = r["first10_rewards"]
-        lines.append(f"{r['row']:34} " + " ".join(f"{v:5.3f}" for v in values) + f"  {np.mean(values):5.3f}")
+        cells = [f"{v:5.3f}" for v in values] + [f"{'-':>5}"] * (10 - len(values))
+        lines.append(f"{r['row']:34} " + " ".join(cells) + f"  {np.mean(values):5.3f}")
     return "\n".join(lines)
 
 

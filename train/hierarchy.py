@@ -237,7 +237,8 @@ class PlanRecord:
     """One planner call: the scene it saw, what came back, and the checks.
 
     valid: the plan passes the verifier on the scene *text* the planner read; valid_true: it
-    also passes on the true scene (hidden box contents and the held object known).
+    passes on the true scene (hidden box contents and the held object known); reason: why it
+    does not (the verifier's message), or the planner's error when there is no plan.
     latency_s: the planner's own time for the plan (recorded when it was made, also for a
     cached plan); wall_s: the time this call took in this run (~0 for a cache or memo hit).
     """
@@ -304,11 +305,12 @@ class EpisodeLog:
 def attribute(log: EpisodeLog) -> tuple[str | None, int | None, str | None]:
     """(category, subtask number, subtask kind) of the first fault of a failed episode; Nones on success.
 
-    Walked in episode order: a plan that fails the verifier on the text the planner read is an
-    invalid plan (no plan at all counts as one); a plan valid on the text but not on the true
-    scene (hidden contents) is a valid-but-wrong plan; otherwise the first of its subtasks that
-    ended with an unsuccessful `done` is an executor failure, and the subtask the budget ran out
-    on is a timeout. Planner-free episodes have no plans: only the executor outcomes count.
+    Walked in episode order. A plan that does not reach the goal on the true scene is the
+    planner's fault: a valid-but-wrong plan when it passes the verifier on the text the planner
+    read (the text cannot show box contents or the held object), an invalid plan otherwise (no
+    plan at all counts as one). For a plan that is valid on the true scene, the first of its
+    subtasks that ended with an unsuccessful `done` is an executor failure, and the subtask the
+    budget ran out on is a timeout. Planner-free episodes have no plans: only the executor counts.
     """
     if log.success:
         return None, None, None
@@ -317,10 +319,8 @@ def attribute(log: EpisodeLog) -> tuple[str | None, int | None, str | None]:
     for p in plan_indices:
         if p is not None:
             plan = log.plans[p]
-            if plan.steps is None or not plan.valid:
-                return INVALID_PLAN, None, None
-            if not plan.valid_true:
-                return WRONG_PLAN, None, None
+            if plan.steps is None or not plan.valid_true:
+                return (WRONG_PLAN if plan.valid else INVALID_PLAN), None, None
         for outcome in log.subtasks:
             if outcome.plan != (p if p is not None else 0):
                 continue
@@ -384,9 +384,8 @@ def plan_one(planner, verify, state, mission: str, round_: int, memo: dict | Non
     valid = valid_true = False
     reason = getattr(result, "error", None) or ("no plan" if steps is None else None)
     if steps is not None:
-        check = verify(steps, text)
-        valid = bool(check.ok)
-        true_check = verify(steps, truth) if valid else check
+        valid = bool(verify(steps, text).ok)
+        true_check = verify(steps, truth)
         valid_true = bool(true_check.ok)
         reason = None if valid_true else true_check.message()
     return PlanRecord(
