@@ -29,7 +29,7 @@ episodes.json (every episode: seed, plans, subtask outcomes, reward, attribution
 Plans of the first round depend only on the scene, so each planner plans each episode once and
 its rows share the plans; LLM plans are also cached on disk by scene (planner/cache.py;
 --no-cache to decode every plan). plan_s counts the planner's own time for the plans a row
-used; plan_wall_s the time spent calling it in this run; exec_s the jitted executor loop
+used (each distinct scene once, as with a cache); plan_wall_s the time spent calling it in this run; exec_s the jitted executor loop
 (compilation apart, compile_s).
 """
 
@@ -69,7 +69,7 @@ DEFAULT_EXECUTORS = "all,distilled,complex,oracle"
 TASK = "complex"
 
 # SPEC Part B 8: Table 10 (mean reward x 100; likely 10-episode means) and Table 11 (the first 10 episodes).
-PAPER_TABLE_10 = {"all": ("PPO", 33), "distilled": ("Distilled PPO", 55), "complex": ("No Language Model", 43)}
+PAPER_TABLE_10 = {"all": ("PPO", 33), "distilled": ("Distilled PPO", 55), "complex": ("No LM", 43)}
 PAPER_TABLE_11 = (
     ("No Language Model (paper)", (0, 0.95537, 0, 0, 0.72479, 0.82893, 0, 0.86612, 0, 0.95537)),
     ("Distilled PPO (paper)", (0.73223, 0.94793, 0.72479, 0, 0.75634, 0.75233, 0.57603, 0, 0, 0.96281)),
@@ -215,6 +215,9 @@ def row_record(row: Row, logs, timing, meta: dict, args) -> dict:
     by_subtask = collections.Counter(f"{log.failed_subtask}:{log.failed_kind}" for log in logs if log.attribution == EXECUTOR)
     first_plans = [log.plans[0] for log in logs if log.plans]
     all_plans = [plan for log in logs for plan in log.plans]
+    distinct = {}  # what planning would cost this row alone, with plans cached by scene: each scene once
+    for plan in all_plans:
+        distinct.setdefault(plan.scene_text, plan.latency_s)
     paper = PAPER_TABLE_10.get(row.executor) if paper_comparable(row) else None
     record = dict(
         row=row.label,
@@ -246,8 +249,9 @@ def row_record(row: Row, logs, timing, meta: dict, args) -> dict:
         first_plans_valid_true=sum(p.valid_true for p in first_plans),
         planner_calls=len(all_plans),
         replans=len(all_plans) - len(first_plans),
-        plan_s=float(sum(p.latency_s for p in all_plans)),
-        plan_latency_mean_s=float(np.mean([p.latency_s for p in all_plans])) if all_plans else None,
+        plan_s=float(sum(distinct.values())),
+        plan_latency_mean_s=float(np.mean(list(distinct.values()))) if distinct else None,
+        distinct_plans=len(distinct),
         plan_wall_s=timing.plan_wall_s,
         plans_from_cache=sum(p.cached for p in all_plans),
         exec_s=timing.exec_s,
@@ -278,7 +282,7 @@ def _ci(values, scale=1.0, fmt="5.1f") -> str:
 def format_table_10(records: list[dict], episodes: int, seed: int) -> str:
     lines = [
         f"Table 10: complex missions (2-4 rooms, locked doors p=0.5, boxed keys p=0.5), {episodes} episodes, eval seed {seed}",
-        f"{'row':34} {'reward x100 [95% CI]':22} {'success % [95% CI]':22} {'paper':>14} {'steps':>6} {'plan_s':>8} {'exec_s':>7} {'compile_s':>9}",
+        f"{'row':34} {'reward x100 [95% CI]':22} {'success % [95% CI]':22} {'paper':>18} {'steps':>6} {'plan_s':>8} {'exec_s':>7} {'compile_s':>9}",
     ]  # fmt: skip
     for r in records:
         if r.get("skipped"):
@@ -286,11 +290,12 @@ def format_table_10(records: list[dict], episodes: int, seed: int) -> str:
             continue
         reward = f"{r['mean_reward_x100']:5.1f} {_ci(r['mean_reward_x100_ci95'])}"
         success = f"{r['success_rate'] * 100:5.1f} {_ci(r['success_rate_ci95'], 100)}"
-        paper = f"{r['paper_mean_reward_x100']} ({r['paper_name']})" if r["paper_name"] else "-"
+        paper = f"{r['paper_mean_reward_x100']} {r['paper_name']}" if r["paper_name"] else "-"
         plan = f"{r['plan_s']:8.2f}" if r["planner"] else f"{'-':>8}"
-        lines.append(f"{r['row']:34} {reward:22} {success:22} {paper:>14} {r['mean_steps']:6.1f} {plan} {r['exec_s']:7.2f} "
+        lines.append(f"{r['row']:34} {reward:22} {success:22} {paper:>18} {r['mean_steps']:6.1f} {plan} {r['exec_s']:7.2f} "
                      f"{r['compile_s']:9.1f}")  # fmt: skip
-    lines.append("paper = the paper's Table 10 (qwen3:30b planner, likely a mean over 10 episodes: Table 11).")
+    lines.append("paper: the paper's Table 10 (PPO = qwen3:30b planner + the all executor; No LM = end-to-end PPO; "
+                 "likely 10-episode means, Table 11). plan_s: planner time for the row's distinct scenes.")
     return "\n".join(lines)
 
 

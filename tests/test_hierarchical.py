@@ -91,10 +91,15 @@ def batch(states):
     return stacked, jax.vmap(jaxgrid.observe, in_axes=(0, None))(stacked, PARAMS.see_through_walls)
 
 
+STACK_PROBE = 7  # a table entry: `done` once the oldest stacked frame is a real one, else `left`
+
+
 def scripted_policy(table, state, obs, key):
-    """A scripted executor: env i plays table[i, t] at step t."""
+    """A scripted executor: env i plays table[i, t] at step t (STACK_PROBE reads the frame stack)."""
     t = jnp.minimum(state.step_count, table.shape[1] - 1)
-    return table[jnp.arange(table.shape[0]), t]
+    action = table[jnp.arange(table.shape[0]), t]
+    oldest_is_real = jnp.any(obs.image[:, 0] != 0, axis=(1, 2, 3))
+    return jnp.where(action == STACK_PROBE, jnp.where(oldest_is_real, DONE, LEFT), action)
 
 
 class CountingPlanner:
@@ -144,6 +149,18 @@ def test_done_switches_subtask_and_an_exhausted_plan_is_replanned():
     assert len(planner.texts) == 3 * (E - 1) + 1 and timing.planner_calls == len(planner.texts)
     assert timing.segments == 3  # one per planning round: every env stops at its plan's end
     assert planner.texts[0] == jaxgrid.describe(two_rooms_loose_key())
+
+
+@pytest.mark.parametrize("reset_stack", [False, True])
+def test_frame_stack_carries_over_between_subtasks_unless_reset(reset_stack):
+    layouts = batch([two_rooms_loose_key()] * E)
+    table = jnp.full((E, PARAMS.max_steps), STACK_PROBE, jnp.int32)
+    planner = ScriptedPlanner("1. pick up red key\n2. toggle red door\n3. go to goal")
+    logs, _ = run_hierarchical(Executor("probe", scripted_policy, table), planner, verify, PARAMS, layouts,
+                               jax.random.key(0), LoopConfig(max_replans=0, reset_stack=reset_stack))  # fmt: skip
+    # the episode's first stack holds 3 zero frames: 3 turns, then `done`; a reset stack starts over at every subtask
+    expected = [LEFT] * 3 + [DONE] * 3 if not reset_stack else ([LEFT] * 3 + [DONE]) * 3
+    assert all(log.actions == expected for log in logs)
 
 
 def test_oracle_and_symbolic_planner_reach_the_goal_on_hand_built_scenes():
