@@ -207,6 +207,22 @@ def test_replan_sees_the_current_scene_and_a_garbage_planner_is_an_invalid_plan(
     assert garbage.attribution == INVALID_PLAN and "numbered" in garbage.plans[0].error
 
 
+class BrokenPlanner:
+    name = "broken"
+
+    def plan(self, text):
+        raise RuntimeError("the model server went away")
+
+
+def test_a_planner_that_raises_fails_its_episodes_without_crashing_the_run():
+    layouts = batch([two_rooms_loose_key()] * E)
+    logs, timing = run_hierarchical(oracle(), BrokenPlanner(), verify, PARAMS, layouts, jax.random.key(0))
+    assert timing.planner_calls == 3 * E and timing.segments == 0
+    for log in logs:
+        assert log.attribution == INVALID_PLAN and log.reward == 0 and log.steps == 0
+        assert log.plans[0].path == "failed" and "RuntimeError: the model server went away" in log.plans[0].error
+
+
 def test_end_to_end_mode_is_the_training_semantics_of_evaluate():
     """planner=None plays the mission alone; a `done` ends the episode unpaid, as in train/evaluate.py."""
     layouts = ev.eval_layouts(PARAMS, ev.eval_keys("complex", E))

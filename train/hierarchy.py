@@ -376,7 +376,12 @@ def plan_one(planner, verify, state, mission: str, round_: int, memo: dict | Non
     result = memo.get(text) if memo is not None else None
     hit = result is not None
     if result is None:
-        result = planner.plan(text)
+        try:
+            result = planner.plan(text)
+        except Exception as err:  # a planner that breaks is a failed plan for this episode, never a crashed run
+            return PlanRecord(round=round_, scene_text=text, steps=None, path="failed", latency_s=0.0,
+                              wall_s=time.perf_counter() - start, cached=False, valid=False, valid_true=False,
+                              reason="planner error", error=f"{type(err).__name__}: {err}")  # fmt: skip
         if memo is not None:
             memo[text] = result
     wall = 0.0 if hit else time.perf_counter() - start
