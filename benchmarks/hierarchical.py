@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import collections
 import csv
+import dataclasses
 import json
 import os
 import platform
@@ -98,6 +99,33 @@ class PlannerSpec:
         return f"{name} {self.mode}"
 
 
+@dataclass(frozen=True)
+class BenchConfig:
+    """The run's settings, parsed once from the command line."""
+
+    episodes: int
+    seed: int = ev.EVAL_SEED
+    max_replans: int = 2
+    reset_stack: bool = False
+    decoder: str = "choices"
+    grammar_steps: str = "valid"
+    repairs: int = 2
+    threads: int = 1
+    cache_dir: str | None = None
+    no_cache: bool = False
+    no_gif: bool = False
+
+    def __post_init__(self):
+        if self.episodes <= 0:
+            raise UsageError("--episodes must be positive")
+        if self.max_replans < 0 or self.repairs < 0 or self.threads < 1:
+            raise UsageError("--max-replans and --repairs must be >= 0, --threads >= 1")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> BenchConfig:
+        return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+
+
 @dataclass
 class Row:
     planner: PlannerSpec | None  # None: end-to-end
@@ -147,7 +175,7 @@ def slug(text: str) -> str:
 # --- building planners and executors -----------------------------------------------------
 
 
-def make_planners(specs: list[PlannerSpec], args) -> dict[PlannerSpec, object]:
+def make_planners(specs: list[PlannerSpec], cfg: BenchConfig) -> dict[PlannerSpec, object]:
     """Each spec's planner, or the reason it cannot run (a string). One loaded model per GGUF file."""
     out, loaded = {}, {}
     for spec in specs:
@@ -156,7 +184,7 @@ def make_planners(specs: list[PlannerSpec], args) -> dict[PlannerSpec, object]:
             continue
         if spec.model not in loaded:
             try:
-                loaded[spec.model] = load_llm(spec.model, args)
+                loaded[spec.model] = load_llm(spec.model, cfg)
             except Exception as err:  # a model that cannot load skips its rows; the others still run
                 loaded[spec.model] = f"{type(err).__name__}: {err}"
         base = loaded[spec.model]
@@ -165,20 +193,20 @@ def make_planners(specs: list[PlannerSpec], args) -> dict[PlannerSpec, object]:
             continue
         from planner.decoding import DecodeConfig
 
-        steps = "none" if spec.mode == "free" else args.grammar_steps
-        out[spec] = base.with_decode(DecodeConfig(mode=spec.mode, grammar_steps=steps, repairs=args.repairs))
+        steps = "none" if spec.mode == "free" else cfg.grammar_steps
+        out[spec] = base.with_decode(DecodeConfig(mode=spec.mode, grammar_steps=steps, repairs=cfg.repairs))
     return out
 
 
-def load_llm(model: str | None, args):
+def load_llm(model: str | None, cfg: BenchConfig):
     from planner.cache import PlanCache
     from planner.llama import LlamaConfig, LlamaCppPlanner
 
-    cache = None if args.no_cache else PlanCache(args.cache_dir)
-    planner = LlamaCppPlanner(LlamaConfig(model=model, n_threads=args.threads, decoder=args.decoder), cache=cache)
+    cache = None if cfg.no_cache else PlanCache(cfg.cache_dir)
+    planner = LlamaCppPlanner(LlamaConfig(model=model, n_threads=cfg.threads, decoder=cfg.decoder), cache=cache)
     planner.warm_up()
     print(f"# planner model {planner.model_path.name}: load {planner.load_s:.2f} s, warm-up {planner.warm_s:.2f} s, "
-          f"decoder {args.decoder}, {args.threads} thread(s)", flush=True)  # fmt: skip
+          f"decoder {cfg.decoder}, {cfg.threads} thread(s)", flush=True)  # fmt: skip
     return planner
 
 
@@ -206,7 +234,7 @@ def paper_comparable(row: Row) -> bool:
     return row.planner.mode in LLM_MODES and row.executor in ("all", "distilled")
 
 
-def row_record(row: Row, logs, timing, meta: dict, args) -> dict:
+def row_record(row: Row, logs, timing, meta: dict, cfg: BenchConfig) -> dict:
     rewards = np.array([log.reward for log in logs], np.float64)
     lengths = np.array([log.steps for log in logs])
     summary = ev.summarize(dict(reward=rewards, length=lengths, mission_id=np.full(len(logs), jaxgrid.mission_id("go to goal"))))[0]
@@ -224,14 +252,14 @@ def row_record(row: Row, logs, timing, meta: dict, args) -> dict:
         planner=row.planner.label if row.planner else None,
         planner_mode=row.planner.mode if row.planner else None,
         planner_model=(row.planner.model or "embedded") if row.planner and row.planner.mode != "symbolic" else None,
-        decoder=args.decoder if row.planner and row.planner.mode != "symbolic" else None,
-        grammar_steps=args.grammar_steps if row.planner and row.planner.mode in ("grammar", "verified") else None,
+        decoder=cfg.decoder if row.planner and row.planner.mode != "symbolic" else None,
+        grammar_steps=cfg.grammar_steps if row.planner and row.planner.mode in ("grammar", "verified") else None,
         executor=row.executor,
         **meta,
         episodes=len(logs),
-        eval_seed=args.seed,
-        max_replans=args.max_replans if row.planner else 0,
-        reset_stack=bool(args.reset_stack),
+        eval_seed=cfg.seed,
+        max_replans=cfg.max_replans if row.planner else 0,
+        reset_stack=bool(cfg.reset_stack),
         mean_reward_x100=summary["reward_x100"],
         mean_reward_x100_ci95=summary["reward_ci"],
         success_rate=summary["success_pct"] / 100,
@@ -262,13 +290,13 @@ def row_record(row: Row, logs, timing, meta: dict, args) -> dict:
     return record
 
 
-def run_row(row: Row, executor: Executor, meta: dict, planner, layouts, memo: dict | None, args) -> dict:
+def run_row(row: Row, executor: Executor, meta: dict, planner, layouts, memo: dict | None, cfg: BenchConfig) -> dict:
     env_params = jaxgrid.params_for_task(TASK)
-    config = LoopConfig(max_replans=args.max_replans, reset_stack=args.reset_stack)
-    key = jax.random.key(args.seed)
+    config = LoopConfig(max_replans=cfg.max_replans, reset_stack=cfg.reset_stack)
+    key = jax.random.key(cfg.seed)
     logs, timing = run_hierarchical(executor, planner, verify, env_params, layouts, key, config, memo=memo)
     row.logs = logs
-    row.record = row_record(row, logs, timing, meta, args)
+    row.record = row_record(row, logs, timing, meta, cfg)
     return row.record
 
 
@@ -415,13 +443,13 @@ def write_gif(path: Path, state, log, env_params, tile: int = 24) -> None:
     iio.imwrite(path, movie, duration=[150] * (len(frames) - 1) + [1500], loop=0)
 
 
-def write_outputs(out: Path, rows: list[Row], layouts, args) -> list[Path]:
+def write_outputs(out: Path, rows: list[Row], layouts, cfg: BenchConfig) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
-    episodes = episode_rows(rows, args.seed)
+    episodes = episode_rows(rows, cfg.seed)
     write_csv(out / "episodes.csv", episodes)
     (out / "episodes.json").write_text(json.dumps(episodes) + "\n")
     written = [out / "episodes.csv", out / "episodes.json"]
-    if args.no_gif:
+    if cfg.no_gif:
         return written
     states = jax.device_get(layouts[0])
     env_params = jaxgrid.params_for_task(TASK)
@@ -476,10 +504,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        if args.episodes <= 0:
-            raise UsageError("--episodes must be positive")
-        if args.max_replans < 0 or args.repairs < 0 or args.threads < 1:
-            raise UsageError("--max-replans and --repairs must be >= 0, --threads >= 1")
+        cfg = BenchConfig.from_args(args)
         executors = parse_executors(args.executor)
         specs = parse_planners(args.planner, args.model)
     except UsageError as err:
@@ -487,20 +512,20 @@ def main(argv=None) -> int:
         return 2
     rows = plan_rows(specs, executors)
     print(f"# hierarchical benchmark on {platform.node()} ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}), "
-          f"jax {jax.__version__} {jax.default_backend()}; {args.episodes} episodes, eval seed {args.seed}", flush=True)  # fmt: skip
+          f"jax {jax.__version__} {jax.default_backend()}; {cfg.episodes} episodes, eval seed {cfg.seed}", flush=True)  # fmt: skip
 
     loaded = {name: make_executor(name, path) for name, path in executors.items()}
     for name, (executor, meta) in loaded.items():
         if executor is None:
             print(f"# executor {name}: {meta}", flush=True)
     needed = {row.planner for row in rows if row.planner is not None and loaded[row.executor][0] is not None}
-    planners = make_planners([s for s in specs if s in needed], args)
+    planners = make_planners([s for s in specs if s in needed], cfg)
     for spec, planner in planners.items():
         if isinstance(planner, str):
             print(f"# planner {spec.label}: skipped: {planner}", flush=True)
 
     env_params = jaxgrid.params_for_task(TASK)
-    layouts = ev.eval_layouts(env_params, ev.eval_keys(TASK, args.episodes, args.seed))
+    layouts = ev.eval_layouts(env_params, ev.eval_keys(TASK, cfg.episodes, cfg.seed))
     memos = {spec: {} for spec in specs}
     records, done_rows = [], []
     for row in rows:
@@ -512,7 +537,7 @@ def main(argv=None) -> int:
                                 skipped=True, reason=reason))  # fmt: skip
             continue
         start = time.perf_counter()
-        record = run_row(row, executor, meta, planner, layouts, memos.get(row.planner), args)
+        record = run_row(row, executor, meta, planner, layouts, memos.get(row.planner), cfg)
         records.append(record)
         done_rows.append(row)
         print(f"# {row.label}: reward x100 {record['mean_reward_x100']:.1f}, success {record['success_rate'] * 100:.1f}% "
@@ -520,13 +545,13 @@ def main(argv=None) -> int:
               f"compile {record['compile_s']:.1f})", flush=True)  # fmt: skip
 
     print()
-    print(format_table_10(records, args.episodes, args.seed))
+    print(format_table_10(records, cfg.episodes, cfg.seed))
     print()
     print(format_table_11(records))
     print()
     print(format_attribution(records))
     if done_rows:
-        written = write_outputs(args.out, done_rows, layouts, args)
+        written = write_outputs(args.out, done_rows, layouts, cfg)
         gifs = sum(p.suffix == ".gif" for p in written)
         print(f"\n# wrote {args.out}/episodes.csv, episodes.json and {gifs} GIFs under {args.out}/gifs")
     if args.json:
