@@ -1,0 +1,248 @@
+"""Distillation: the KL loss, dataset collection (shapes, dtypes, labels from the right
+teacher, the successful-episodes filter), learning a teacher's actions from a tiny dataset,
+DAgger labels, the CLI end to end and its one-line error for a missing teacher.
+
+The teachers are four fixed, randomly initialised networks of a tiny architecture (so the
+tests compile and run fast), their action heads scaled up so that each has a peaked,
+state-dependent policy: distinct teachers whose labels can be told apart, and a mapping a
+learner can be seen to learn. One session fixture saves them as checkpoints and collects
+one small dataset that several tests share.
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxgrid.missions import KIND_NAMES, MISSION_KIND
+from train import checkpoint as ckpt
+from train import distill as D
+from train import evaluate as ev
+from train.network import ActorCritic, NetworkConfig, init_params
+
+TINY_NET = NetworkConfig(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
+CFG = D.DistillConfig(episodes=8, num_envs=8, epochs=2, batch_size=64, heldout=0.1, seed=3)
+HEAD_SCALE = 8.0  # logits x 8: a peaked policy (a random head alone is close to uniform)
+
+
+def peaked_random_params(seed: int):
+    _, params = init_params(jax.random.key(seed), TINY_NET)
+    head = sorted(params["actor"])[-1]
+    params["actor"][head]["kernel"] = params["actor"][head]["kernel"] * HEAD_SCALE
+    return params
+
+
+@pytest.fixture(scope="session")
+def teacher_dirs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("teachers")
+    paths = {}
+    for i, name in enumerate(D.DEFAULT_TEACHERS):
+        config = dict(network=TINY_NET.to_dict(), ppo=dict(task=name))
+        ckpt.save(root / name / ckpt.CKPT_DIR, 0, peaked_random_params(100 + i), config, dict(update=0))
+        paths[name] = str(root / name)
+    return paths
+
+
+@pytest.fixture(scope="session")
+def teachers(teacher_dirs):
+    return D.load_teachers(teacher_dirs)
+
+
+@pytest.fixture(scope="session")
+def dataset(teachers):
+    return D.collect(CFG, teachers, jax.random.key(0), CFG.episodes)
+
+
+@functools.lru_cache(maxsize=None)
+def _probs_fn(network: NetworkConfig):
+    model = ActorCritic(network)
+    return jax.jit(lambda params, obs: model.apply({"params": params}, obs)[0].probs)
+
+
+def policy_probs(network: NetworkConfig, params, obs, chunk: int = 256) -> np.ndarray:
+    """A network's softmax on host-side samples, computed independently of the collector
+    (jitted, in fixed-size padded chunks: one compile for every call)."""
+    n = obs.mission_id.shape[0]
+    rows = np.resize(np.arange(n), -(-n // chunk) * chunk)
+    fn = _probs_fn(network)
+    out = [np.asarray(fn(params, jax.tree.map(lambda x: x[rows[i : i + chunk]], obs))) for i in range(0, rows.size, chunk)]
+    return np.concatenate(out)[:n]
+
+
+def teacher_probs(teachers: D.Teachers, kind: int, obs) -> np.ndarray:
+    return policy_probs(teachers.network, jax.tree.map(lambda x: x[kind], teachers.params), obs)
+
+
+def assert_labels_from_kind_teacher(teachers, data: D.Dataset, per_kind: int = 64):
+    kinds = data.kind
+    for k in range(len(KIND_NAMES)):
+        rows = np.flatnonzero(kinds == k)[:per_kind]
+        assert rows.size, f"no samples of kind {KIND_NAMES[k]}"
+        sub = D.take(data, rows)
+        np.testing.assert_allclose(sub.probs, teacher_probs(teachers, k, sub.obs), atol=1e-5)
+        for other in set(range(len(KIND_NAMES))) - {k}:  # the teachers are distinguishable
+            assert np.abs(sub.probs - teacher_probs(teachers, other, sub.obs)).max() > 1e-2
+
+
+# --- the loss ------------------------------------------------------------------------
+
+
+def test_kl_is_zero_for_equal_distributions_and_positive_otherwise():
+    logits = jax.random.normal(jax.random.key(0), (32, 7)) * 3
+    p = jax.nn.softmax(logits)
+    np.testing.assert_allclose(D.kl_divergence(p, logits), 0.0, atol=1e-6)
+    np.testing.assert_allclose(D.kl_divergence(p, logits + 5.0), 0.0, atol=1e-6)  # logits are shift-invariant
+    other = jax.random.normal(jax.random.key(1), (32, 7))
+    kl = np.asarray(D.kl_divergence(p, other))
+    assert kl.shape == (32,) and np.all(kl > 1e-3)
+    q = np.asarray(jax.nn.softmax(other), np.float64)
+    p64 = np.asarray(p, np.float64)
+    np.testing.assert_allclose(kl, (p64 * (np.log(p64) - np.log(q))).sum(-1), rtol=1e-4)
+    # a one-hot teacher: 0 log 0 = 0, the loss is the cross-entropy
+    one_hot = jax.nn.one_hot(jnp.arange(32) % 7, 7)
+    np.testing.assert_allclose(D.kl_divergence(one_hot, other), -np.log(q[np.arange(32), np.arange(32) % 7]), rtol=1e-4)
+
+
+# --- dataset collection --------------------------------------------------------------
+
+
+def test_dataset_shapes_dtypes_and_stats(dataset):
+    data, stats = dataset
+    s = len(data)
+    chex.assert_shape(data.obs.image, (s, 4, 7, 7, 3))
+    chex.assert_type(data.obs.image, np.uint8)
+    chex.assert_shape(data.obs.direction, (s, 4, 4))
+    chex.assert_type(data.obs.direction, np.uint8)
+    chex.assert_shape(data.obs.mission, (s, 32))
+    chex.assert_type(data.obs.mission, np.uint8)
+    chex.assert_shape(data.obs.mission_id, (s,))
+    chex.assert_type(data.obs.mission_id, np.int32)
+    chex.assert_shape(data.probs, (s, 7))
+    chex.assert_type(data.probs, np.float32)
+    chex.assert_shape(data.episode, (s,))
+    np.testing.assert_allclose(data.probs.sum(-1), 1.0, atol=1e-5)
+    assert all(isinstance(x, np.ndarray) for x in jax.tree.leaves(data))  # host memory
+    kinds = data.kind
+    for k, kind in enumerate(KIND_NAMES):
+        assert stats[kind]["episodes"] == CFG.episodes
+        assert stats[kind]["samples"] == int((kinds == k).sum())
+    assert stats["env_steps"] == s  # every episode kept (no filter by default)
+    # episodes are contiguous, in time order: each starts from a zero-filled frame stack
+    ep = data.episode
+    assert np.unique(ep).size == len(KIND_NAMES) * CFG.episodes
+    starts = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1]])
+    assert starts.size == np.unique(ep).size
+    assert not data.obs.direction[starts, :3].any() and np.all(data.obs.direction[starts, 3].sum(-1) == 1)
+    assert not data.obs.image[starts, :3].any()
+    # the mission of an episode is fixed, and the tokens are the mission table's
+    from jaxgrid.missions import MISSION_TOKENS
+
+    np.testing.assert_array_equal(data.obs.mission, MISSION_TOKENS[data.obs.mission_id])
+    assert all(np.unique(data.obs.mission_id[ep == e]).size == 1 for e in np.unique(ep)[:16])
+
+
+def test_labels_come_from_the_teacher_of_the_episodes_subtask(teachers, dataset):
+    assert_labels_from_kind_teacher(teachers, dataset[0])
+
+
+def test_teacher_acts_greedily(teachers, dataset):
+    """Consecutive samples of an episode: the direction changes exactly as the teacher's argmax says for turns."""
+    data, _ = dataset
+    ep, actions = data.episode, data.probs.argmax(-1)
+    same = ep[1:] == ep[:-1]
+    before, after = data.obs.direction[:-1, 3].argmax(-1), data.obs.direction[1:, 3].argmax(-1)
+    turn = {0: -1, 1: 1}
+    for i in np.flatnonzero(same):
+        expected = (before[i] + turn.get(int(actions[i]), 0)) % 4
+        assert after[i] == expected, (i, actions[i], before[i], after[i])
+
+
+def test_successful_only_keeps_the_successful_episodes(teachers):
+    data, stats = D.collect(CFG, teachers, jax.random.key(0), CFG.episodes, successful_only=True)
+    n_success = sum(round(stats[k]["success"] * stats[k]["episodes"]) for k in KIND_NAMES)
+    assert np.unique(data.episode).size == n_success
+    assert stats["env_steps"] >= len(data)
+
+
+# --- learning ------------------------------------------------------------------------
+
+
+def test_distillation_raises_agreement_well_above_chance(tmp_path, teachers, dataset):
+    data, _ = dataset
+    cfg = CFG.replace(epochs=12, lr=1e-2, heldout=0.0)
+    run = D.Run(tmp_path / "run", cfg, teachers.network, {}, log=lambda _: None)
+    rows = np.arange(len(data), dtype=np.int32)
+    learner0 = init_params(jax.random.key(7), TINY_NET)[1]
+    _, _, evaluate = D.make_learner(TINY_NET, cfg, rows.size)
+    batches = D.eval_batches(rows, 1024)
+    loss0, agree0 = map(float, evaluate(learner0, jax.device_put(data), *batches))
+    result = D.fit(run, learner0, data, rows, rows[:0], cfg.epochs, 0, jax.random.key(1))
+    loss1, agree1 = map(float, evaluate(result["params"], jax.device_put(data), *batches))
+    labels = data.probs.argmax(-1)
+    majority = np.bincount(labels, minlength=7).max() / labels.size  # the best constant policy
+    assert loss1 < 0.5 * loss0, (loss0, loss1)
+    assert agree1 > max(agree0, majority) + 0.15 and agree1 > 0.6, (agree0, agree1, majority)
+    # the kept checkpoint is the best by loss (no held-out split: the training loss) and loads for evaluation
+    _, params, restored = ev.load_model(tmp_path / "run")
+    assert restored.meta["epoch"] == result["best_epoch"]
+    assert restored.config["ppo"]["task"] == "all" and NetworkConfig.from_dict(restored.config["network"]) == TINY_NET
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(result["params"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_dagger_labels_learner_states_with_the_right_teacher(teachers):
+    learner = peaked_random_params(999)
+    data, stats = D.collect(CFG, teachers, jax.random.key(5), CFG.episodes, learner_params=learner)
+    assert all(stats[k]["episodes"] == CFG.episodes for k in KIND_NAMES)
+    assert_labels_from_kind_teacher(teachers, data)
+    # the learner acted: its own greedy turns, not the teacher's, explain the trajectory
+    actions = policy_probs(TINY_NET, learner, data.obs).argmax(-1)
+    ep = data.episode
+    same = np.flatnonzero(ep[1:] == ep[:-1])
+    before, after = data.obs.direction[:-1, 3].argmax(-1), data.obs.direction[1:, 3].argmax(-1)
+    turn = {0: -1, 1: 1}
+    expected = (before[same] + np.array([turn.get(int(a), 0) for a in actions[same]])) % 4
+    np.testing.assert_array_equal(after[same], expected)
+
+
+# --- the CLI -------------------------------------------------------------------------
+
+
+def test_cli_end_to_end_with_dagger(tmp_path, teacher_dirs):
+    out = tmp_path / "run"
+    args = ["--teachers"] + [f"{k}={v}" for k, v in teacher_dirs.items()]
+    args += ["--episodes", "8", "--num-envs", "8", "--epochs", "2", "--batch-size", "64", "--seed", "3"]
+    args += ["--dagger", "--rounds", "1", "--dagger-episodes", "8", "--out", str(out), "--json", str(tmp_path / "s.json")]
+    assert D.main(args) == 0
+    with open(out / "curve.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(int(r["round"]), int(r["epoch"])) for r in rows] == [(0, 1), (0, 2), (1, 1), (1, 2)]
+    assert all(np.isfinite(float(r["heldout_loss"])) for r in rows)
+    assert (out / "curve.png").stat().st_size > 1000
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert [r["round"] for r in summary["rounds"]] == [0, 1]
+    assert summary["rounds"][1]["samples"] > summary["teacher_dataset"]["samples"]
+    assert set(summary["rounds"][1]["learner_rollouts"]) >= set(KIND_NAMES)
+    _, _, best = ev.load_model(out)  # what `train/evaluate.py OUT` reads: the best of the last round
+    assert best.meta["round"] == 1 and best.config["ppo"]["task"] == "all"
+    last = ckpt.load(out / "last")
+    assert last.meta["round"] == 1 and last.meta["epoch"] == 2
+    assert D.main(args) == 2  # the run directory is not overwritten
+
+
+def test_missing_teacher_is_a_one_line_error(tmp_path, teacher_dirs, capsys):
+    missing = tmp_path / "no_such_ckpt"
+    args = ["--teachers", f"pickup={missing}"] + [f"{k}={v}" for k, v in teacher_dirs.items() if k != "pickup"]
+    assert D.main(args + ["--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(missing) in err and "teacher pickup" in err and "Traceback" not in err
+    assert not (tmp_path / "run").exists()
+    assert D.main(["--teachers", "jump=x", "--out", str(tmp_path / "run")]) == 2
+    assert "unknown teacher 'jump'" in capsys.readouterr().err
