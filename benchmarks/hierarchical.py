@@ -355,6 +355,9 @@ def format_attribution(records: list[dict]) -> str:
         extra = f"; unattributed {f['unattributed']}" if f["unattributed"] else ""
         lines.append(f"{r['row']:34} {r['failed']:6d} {f['invalid_plan']:7d} {f['valid_but_wrong_plan']:6d} "
                      f"{f['executor_failure']:8d} {f['timeout']:7d}  exec: {detail}; timeout: {timeouts}; plans: {paths}{extra}")  # fmt: skip
+    lines.append("invalid: the plan fails on the true scene and on the text the planner read (or there is no plan); wrong: it "
+                 "passes on the text but not on the true scene; executor: a `done` that did not complete subtask #k of a "
+                 "plan valid on the true scene; timeout: the 121 steps ran out on that subtask.")  # fmt: skip
     return "\n".join(lines)
 
 
