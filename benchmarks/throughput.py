@@ -54,6 +54,21 @@ class BenchConfig:
     # secondary rows (the frame-stacked env, navix's second env) run at these sizes; None = batch_sizes
     secondary_batch_sizes: tuple[int, ...] | None = None
     navix_envs: tuple[str, ...] = ("Navix-DoorKey-8x8-v0", "Navix-KeyCorridorS3R3-v0")  # the first is the reference
+    # PPO training (the ppo and sb3 suites): ours at these env counts x ppo_steps, timed over ppo_updates updates
+    ppo_envs: tuple[int, ...] = (1024, 4096)
+    ppo_steps: int = 16
+    ppo_updates: int = 3
+    ppo_task: str = "all"
+    ppo_pool_size: int = 4096
+    # stable-baselines3: 16 envs x sb3_n_steps per update (the original: 1024), sb3_updates per timed repeat
+    sb3_envs: int = 16
+    sb3_n_steps: int = 1024
+    sb3_updates: int = 1
+    sb3_repeats: int = 3
+    sb3_variants: tuple[str, ...] = ("distinct", "per-sample")  # how the torch network runs the mission GRU
+    # torch intra-op threads; None = torch's default (one per core). One: with 2 on this 2-core machine
+    # beside other work, OpenMP's spinning threads made a batch-16 forward pass ~10x slower
+    sb3_torch_threads: int | None = 1
 
     def secondary_sizes(self) -> tuple[int, ...]:
         return self.batch_sizes if self.secondary_batch_sizes is None else self.secondary_batch_sizes
@@ -65,9 +80,12 @@ class BenchConfig:
 FULL = BenchConfig()
 QUICK = BenchConfig(batch_sizes=(1, 64, 4096), steps_per_repeat=100_000, min_scan=20, max_scan=500, repeats=3,
                     pool_size=512, python_steps=2000, python_repeats=3, secondary_batch_sizes=(4096,),
-                    navix_envs=("Navix-DoorKey-8x8-v0",))  # each navix compile costs 10-20 s here
+                    navix_envs=("Navix-DoorKey-8x8-v0",),  # each navix compile costs 10-20 s here
+                    ppo_envs=(1024,), ppo_updates=2, ppo_pool_size=1024,  # PPO compiles for ~1 minute
+                    sb3_n_steps=128)  # the same 256-sample minibatches, shorter rollouts
 SMOKE = BenchConfig(batch_sizes=(8,), steps_per_repeat=80, min_scan=10, max_scan=10, repeats=1, pool_size=16,
-                    python_steps=20, python_repeats=1)
+                    python_steps=20, python_repeats=1, ppo_envs=(8,), ppo_steps=4, ppo_updates=1, ppo_pool_size=16,
+                    sb3_envs=2, sb3_n_steps=16, sb3_updates=1, sb3_repeats=1, sb3_variants=("distinct",))
 
 SKIPPED = "skipped (not installed)"
 
@@ -366,6 +384,270 @@ def minigrid_suite(cfg: BenchConfig) -> list[dict]:
     return rows
 
 
+# --- PPO training: ours vs stable-baselines3 ---------------------------------------------
+
+PPO_SUITES = ("ppo", "sb3")  # training rows: their own table and ratio, not the env ratios
+PPO_VIEW = "see-through, 4 frames"
+
+
+def measure_ppo(num_envs: int, num_steps: int = 16, updates: int = 3, *, task: str = "all", num_epochs: int = 4,
+                num_minibatches: int = 4, pool_size: int = 4096, num_devices: int = 1, seed: int = 0,
+                network=None, room_counts: tuple[int, ...] | None = None) -> dict:
+    """Our PPO (train/ppo.py's `make_update`: the paper's network, SPEC B4 hyperparameters)
+    at `num_envs` x `num_steps` samples per update, timed phase by phase like
+    `train.ppo.benchmark_training`: after an untimed compile-and-warm-up update, `updates`
+    timed updates of rollout (env steps + inference + bootstrap + GAE), learn (epochs x
+    minibatches of Adam steps) and the pool refresh (256 fresh layouts; the training loop
+    does it after every update); the record holds each phase's median and
+    steps_per_s = samples per update / the sum of the medians. compile_s is the start-up:
+    the layout pool, the runner and the compiles of all three phases.
+
+    num_devices > 1 shards envs and minibatches over a mesh as `train` does (needs that
+    many devices, e.g. XLA_FLAGS=--xla_force_host_platform_device_count=2 set before jax starts).
+    `network` (a NetworkConfig) and `room_counts` are for the smoke test.
+    """
+    from train.ppo import PPOConfig, make_mesh, make_update
+
+    extra = {} if network is None else {"network": network}
+    cfg = PPOConfig(task=task, num_envs=num_envs, num_steps=num_steps, num_epochs=num_epochs,
+                    num_minibatches=num_minibatches, pool_size=pool_size, pool_refresh=min(256, pool_size),
+                    seed=seed, room_counts=room_counts, **extra)
+    mesh = make_mesh(num_devices) if num_devices > 1 else None
+    fns = make_update(cfg, mesh)
+    t0 = time.perf_counter()
+    runner = fns.init_runner(jax.random.key(seed))
+    if mesh is not None:
+        runner = jax.device_put(runner, fns.shardings(runner))
+    rollout = jax.jit(fns.rollout).lower(runner).compile()
+    out = jax.block_until_ready(rollout(runner))
+    learn = jax.jit(fns.learn).lower(*out[:4]).compile()
+    r = jax.block_until_ready(fns.refresh_runner(learn(*out[:4])[0]))
+    compile_s = time.perf_counter() - t0
+    times: dict[str, list[float]] = {"rollout_s": [], "learn_s": [], "refresh_s": []}
+    for _ in range(updates):
+        t = time.perf_counter()
+        r, traj, adv, ret, _ = jax.block_until_ready(rollout(r))
+        times["rollout_s"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        r, _ = jax.block_until_ready(learn(r, traj, adv, ret))
+        times["learn_s"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        r = jax.block_until_ready(fns.refresh_runner(r))
+        times["refresh_s"].append(time.perf_counter() - t)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    update_s = sum(med.values())
+    return dict(steps_per_s=cfg.batch_size / update_s, compile_s=compile_s, median_repeat_s=update_s, repeats=updates,
+                scan_steps=num_steps, samples_per_update=cfg.batch_size, minibatch_size=cfg.minibatch_size,
+                num_epochs=num_epochs, num_minibatches=num_minibatches, task=task, devices=num_devices,
+                rollout_frac=med["rollout_s"] / update_s, **med)
+
+
+@register("ppo")
+def ppo_suite(cfg: BenchConfig) -> list[dict]:
+    """Our PPO training env-steps/s and its rollout/learn split, at each of cfg.ppo_envs."""
+    try:
+        import train.ppo  # noqa: F401
+    except ImportError:  # the `train` extra
+        return [record("ppo", _ppo_name(cfg), PPO_VIEW, n, status=SKIPPED) for n in cfg.ppo_envs]
+    rows = []
+    n_dev = len(jax.devices())
+    for n in cfg.ppo_envs:
+        try:
+            result = measure_ppo(n, cfg.ppo_steps, cfg.ppo_updates, task=cfg.ppo_task, pool_size=cfg.ppo_pool_size,
+                                 num_devices=n_dev if n % n_dev == 0 else 1, seed=cfg.seed)
+            rows.append(record("ppo", _ppo_name(cfg), PPO_VIEW, n, **result))
+        except Exception as err:
+            rows.append(record("ppo", _ppo_name(cfg), PPO_VIEW, n, status=f"error: {type(err).__name__}: {err}"))
+        _progress(rows[-1])
+    return rows
+
+
+def _ppo_name(cfg: BenchConfig) -> str:
+    return f"ours: jax PPO, task {cfg.ppo_task}"
+
+
+# The stable-baselines3 baseline: what a user of the original would run. SB3's PPO with the
+# original's pipeline (SPEC B1.4: make_vec_env -> VecTransposeImage -> VecFrameStack(4)) on the
+# real `minigrid`, a torch copy of train/network.py and the same hyperparameters (SPEC B4).
+# KeyCorridorS4R3 is the registered MiniGrid env nearest ours: 10x10, rooms off a corridor, a
+# locked door and its key, a "pick up the <colour> ball" mission that fits 32 tokens, the 7x7
+# view; max_steps is set to ours (121) so episodes reset as often.
+SB3_ENV = "MiniGrid-KeyCorridorS4R3-v0"
+SB3_MAX_STEPS = 121
+SB3_VIEW = "occluded, 4 frames"
+SB3_GRU = {
+    "distinct": "GRU per distinct mission",  # as ours: torch.unique over the batch's missions
+    "per-sample": "GRU per sample",  # the original's extractor
+}
+
+
+def _sb3_classes():
+    """The torch feature extractor and the gymnasium wrapper (imported lazily: optional extra)."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+    from torch import nn
+
+    from jaxgrid.missions import MISSION_LENGTH, VOCAB_SIZE, tokenize
+
+    class DictObs(gym.ObservationWrapper):
+        """minigrid's obs -> {direction one-hot (4,) uint8, image (7, 7, 3) uint8, mission tokens (32,) uint8}."""
+
+        def __init__(self, env):
+            super().__init__(env)
+            self.observation_space = gym.spaces.Dict({
+                "direction": gym.spaces.Box(0, 1, (4,), np.uint8),
+                "image": env.observation_space["image"],
+                "mission": gym.spaces.Box(0, VOCAB_SIZE - 1, (MISSION_LENGTH,), np.uint8),
+            })
+            self._tokens: dict[str, np.ndarray] = {}
+            self._eye = np.eye(4, dtype=np.uint8)
+
+        def observation(self, obs):
+            text = obs["mission"]
+            if text not in self._tokens:
+                self._tokens[text] = tokenize(text[:MISSION_LENGTH]).astype(np.uint8)
+            return {"direction": self._eye[obs["direction"]], "image": obs["image"], "mission": self._tokens[text]}
+
+    class ExecutorExtractor(BaseFeaturesExtractor):
+        """train/network.py in torch: image (12, 7, 7) -> conv 2x2 16 -> relu -> maxpool 2 -> conv 32 -> relu
+        -> conv 64 -> relu (64); stacked directions (16,) -> linear 16; the newest frame's mission tokens
+        -> embedding 32 -> GRU 128 (final state). Features [direction, image, mission] = 208."""
+
+        def __init__(self, observation_space, gru: str = "distinct"):
+            super().__init__(observation_space, features_dim=16 + 64 + 128)
+            if gru not in SB3_GRU:
+                raise ValueError(f"gru must be one of {', '.join(SB3_GRU)}")
+            self.distinct = gru == "distinct"
+            channels = observation_space["image"].shape[0]
+            self.cnn = nn.Sequential(
+                nn.Conv2d(channels, 16, 2), nn.ReLU(), nn.MaxPool2d(2),
+                nn.Conv2d(16, 32, 2), nn.ReLU(), nn.Conv2d(32, 64, 2), nn.ReLU(), nn.Flatten(),
+            )  # fmt: skip
+            self.direction = nn.Linear(observation_space["direction"].shape[0], 16)
+            self.embed = nn.Embedding(VOCAB_SIZE, 32)
+            self.gru = nn.GRU(32, 128, batch_first=True)
+
+        def forward(self, obs):
+            tokens = obs["mission"][:, -MISSION_LENGTH:].long()  # frame-stacked: the newest frame is last
+            if self.distinct:
+                tokens, index = torch.unique(tokens, dim=0, return_inverse=True)
+            mission = self.gru(self.embed(tokens))[1][0]
+            if self.distinct:
+                mission = mission[index]
+            return torch.cat([self.direction(obs["direction"]), self.cnn(obs["image"]), mission], dim=1)
+
+    return DictObs, ExecutorExtractor
+
+
+def make_sb3_ppo(n_envs: int = 16, n_steps: int = 1024, *, gru: str = "distinct", seed: int = 0):
+    """SB3 PPO on `SB3_ENV` with the executor network and the original's hyperparameters."""
+    import minigrid  # noqa: F401  (registers the envs)
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack, VecTransposeImage
+    from torch import nn
+
+    from train.ppo import PPOConfig
+
+    DictObs, ExecutorExtractor = _sb3_classes()
+    d = PPOConfig()
+    # DummyVecEnv: on 2 cores, 16 subprocesses (SubprocVecEnv) only add IPC
+    venv = make_vec_env(SB3_ENV, n_envs=n_envs, seed=seed, wrapper_class=DictObs, vec_env_cls=DummyVecEnv,
+                        env_kwargs=dict(max_steps=SB3_MAX_STEPS))
+    venv = VecFrameStack(VecTransposeImage(venv), 4, channels_order="first")
+    policy_kwargs = dict(features_extractor_class=ExecutorExtractor, features_extractor_kwargs=dict(gru=gru),
+                         net_arch=dict(pi=list(d.network.hidden), vf=list(d.network.hidden)), activation_fn=nn.Tanh)
+    return PPO("MultiInputPolicy", venv, n_steps=n_steps, batch_size=256, n_epochs=d.num_epochs, gamma=d.gamma,
+               gae_lambda=d.gae_lambda, clip_range=d.clip_eps, clip_range_vf=d.clip_vf, ent_coef=d.ent_coef,
+               vf_coef=d.vf_coef, max_grad_norm=d.max_grad_norm, learning_rate=d.lr_init, policy_kwargs=policy_kwargs,
+               device="cpu", seed=seed, verbose=0)
+
+
+def measure_sb3(n_envs: int = 16, n_steps: int = 1024, updates: int = 1, repeats: int = 3, *, gru: str = "distinct",
+                torch_threads: int | None = 1, seed: int = 0) -> dict:
+    """Env-steps/s of SB3's `model.learn(updates x n_envs x n_steps)`, median over `repeats` calls,
+    after an untimed start-up (env and model construction and one first update: compile_s).
+    rollout_s / learn_s: the median time per update in `collect_rollouts` / `train`."""
+    import torch
+
+    threads = torch.get_num_threads()
+    if torch_threads is not None:
+        torch.set_num_threads(torch_threads)
+    try:
+        return _measure_sb3(n_envs, n_steps, updates, repeats, gru, seed)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _measure_sb3(n_envs, n_steps, updates, repeats, gru, seed) -> dict:
+    import torch
+
+    t0 = time.perf_counter()
+    model = make_sb3_ppo(n_envs, n_steps, gru=gru, seed=seed)
+    phase = {"rollout_s": 0.0, "learn_s": 0.0}
+
+    def timed(name, fn):
+        def run(*args, **kwargs):
+            t = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                phase[name] += time.perf_counter() - t
+        return run
+
+    model.collect_rollouts = timed("rollout_s", model.collect_rollouts)  # learn() calls these per update
+    model.train = timed("learn_s", model.train)
+    samples = n_envs * n_steps
+    model.learn(samples)  # start-up: first rollout and update, untimed
+    compile_s = time.perf_counter() - t0
+    times, per_phase = [], {k: [] for k in phase}
+    for _ in range(repeats):
+        for k in phase:
+            phase[k] = 0.0
+        t = time.perf_counter()
+        model.learn(updates * samples, reset_num_timesteps=False)
+        times.append(time.perf_counter() - t)
+        for k in phase:
+            per_phase[k].append(phase[k] / updates)
+    model.env.close()
+    median_s = statistics.median(times)
+    med = {k: statistics.median(v) for k, v in per_phase.items()}
+    return dict(steps_per_s=updates * samples / median_s, best_steps_per_s=updates * samples / min(times),
+                compile_s=compile_s, median_repeat_s=median_s, repeats=repeats, scan_steps=n_steps,
+                samples_per_update=samples, minibatch_size=256, num_epochs=model.n_epochs,
+                num_minibatches=samples // 256, gru=gru, torch_threads=torch.get_num_threads(),
+                rollout_frac=med["rollout_s"] / max(med["rollout_s"] + med["learn_s"], 1e-12), **med)
+
+
+@register("sb3")
+def sb3_suite(cfg: BenchConfig) -> list[dict]:
+    """stable-baselines3 PPO on the original minigrid, one row per mission-GRU variant."""
+    def name(gru):
+        return f"SB3 PPO, torch, {SB3_GRU[gru]} ({SB3_ENV.removeprefix('MiniGrid-').removesuffix('-v0')})"
+
+    try:
+        import minigrid  # noqa: F401
+        import stable_baselines3  # noqa: F401
+        import torch  # noqa: F401
+
+        import train.ppo  # noqa: F401
+    except ImportError as err:
+        print(f"note: the SB3 baseline is skipped ({err.name} is not installed: pip install -e '.[sb3]')",
+              file=sys.stderr, flush=True)
+        return [record("sb3", name(g), SB3_VIEW, cfg.sb3_envs, status=SKIPPED) for g in cfg.sb3_variants]
+    rows = []
+    for gru in cfg.sb3_variants:
+        try:
+            result = measure_sb3(cfg.sb3_envs, cfg.sb3_n_steps, cfg.sb3_updates, cfg.sb3_repeats, gru=gru,
+                                 torch_threads=cfg.sb3_torch_threads, seed=cfg.seed)
+            rows.append(record("sb3", name(gru), SB3_VIEW, cfg.sb3_envs, **result))
+        except Exception as err:
+            rows.append(record("sb3", name(gru), SB3_VIEW, cfg.sb3_envs, status=f"error: {type(err).__name__}: {err}"))
+        _progress(rows[-1])
+    return rows
+
+
 # --- ratios, table, header -------------------------------------------------------------
 
 
@@ -377,8 +659,14 @@ def add_ratios(rows: list[dict]) -> list[dict]:
     for r in rows:
         sps = r["steps_per_s"]
         nav = navix_ref.get(r["n_envs"])
-        r["ratio_vs_navix_doorkey8x8"] = sps / nav if sps and nav else None
-        r["ratio_vs_minigrid"] = sps / minigrid_ref if sps and minigrid_ref else None
+        env_row = r["suite"] not in PPO_SUITES
+        r["ratio_vs_navix_doorkey8x8"] = sps / nav if sps and nav and env_row else None
+        r["ratio_vs_minigrid"] = sps / minigrid_ref if sps and minigrid_ref and env_row else None
+    # training rows: env-steps/s over SB3's (the first SB3 row measured, the stronger variant)
+    sb3_ref = next((r["steps_per_s"] for r in rows if r["suite"] == "sb3" and r["steps_per_s"]), None)
+    for r in rows:
+        if r["suite"] in PPO_SUITES:
+            r["ratio_vs_sb3"] = r["steps_per_s"] / sb3_ref if r["steps_per_s"] and sb3_ref else None
     return rows
 
 
@@ -403,6 +691,38 @@ def format_row(r: dict) -> str:
 def format_table(rows: list[dict]) -> str:
     head = " ".join(name.ljust(w) if i < 2 else name.rjust(w) for i, (name, w) in enumerate(COLUMNS))
     return "\n".join([head, "-" * len(head)] + [format_row(r) for r in rows])
+
+
+TRAIN_COLUMNS = (("trainer", 62), ("envs x steps", 12), ("env-steps/s", 11), ("rollout s", 9), ("learn s", 8),
+                 ("rollout %", 9), ("start-up s", 10), ("x sb3", 6))
+
+
+def format_training_row(r: dict) -> str:
+    shape = f"{r['n_envs']} x {r['scan_steps']}" if r.get("scan_steps") else str(r["n_envs"])
+    if r["status"] != "ok":
+        return f"{r['env']:<62} {shape:>12} {r['status']}"
+    rollout_pct = None if r.get("rollout_frac") is None else 100 * r["rollout_frac"]
+    cells = (r["env"], shape, _fmt(r["steps_per_s"], ",.0f"), _fmt(r.get("rollout_s"), ".2f"),
+             _fmt(r.get("learn_s"), ".2f"), _fmt(rollout_pct, ".0f"), _fmt(r["compile_s"], ".0f"),
+             _fmt(r.get("ratio_vs_sb3"), ".1f"))
+    return " ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, (_, w)) in enumerate(zip(cells, TRAIN_COLUMNS)))
+
+
+def format_training_table(rows: list[dict]) -> str:
+    """PPO training rows: per-update times (median), the share of the rollout, env-steps/s over SB3's."""
+    head = " ".join(n.ljust(w) if i == 0 else n.rjust(w) for i, (n, w) in enumerate(TRAIN_COLUMNS))
+    return "\n".join([head, "-" * len(head)] + [format_training_row(r) for r in rows])
+
+
+def training_summary(rows: list[dict]) -> str | None:
+    """One line: ours (the first PPO row) over each SB3 row."""
+    ours = next((r for r in rows if r["suite"] == "ppo" and r["steps_per_s"]), None)
+    sb3 = [r for r in rows if r["suite"] == "sb3" and r["steps_per_s"]]
+    if ours is None or not sb3:
+        return None
+    parts = [f"{ours['steps_per_s'] / r['steps_per_s']:.1f}x SB3 with the {SB3_GRU.get(r.get('gru'), '?')}" for r in sb3]
+    return (f"PPO training env-steps/s, ours ({ours['n_envs']} envs x {ours['scan_steps']} steps) / SB3 "
+            f"({sb3[0]['n_envs']} envs x {sb3[0]['scan_steps']} steps): " + "; ".join(parts))
 
 
 def _version(module: str) -> str:
@@ -473,7 +793,17 @@ def main(argv=None) -> list[dict]:
     for name in args.only or DEFAULT_SUITES:
         rows.extend(SUITES[name](cfg))
     add_ratios(rows)
-    print(format_table(rows))
+    env_rows = [r for r in rows if r["suite"] not in PPO_SUITES]
+    train_rows = [r for r in rows if r["suite"] in PPO_SUITES]
+    if env_rows:
+        print(format_table(env_rows))
+    if train_rows:
+        print(("\n" if env_rows else "") + "PPO training (4 epochs; SB3: minibatches of 256, ours: 4 per epoch; times per update, "
+              "median; start-up = compile or model build + first update, untimed):")
+        print(format_training_table(train_rows))
+        summary = training_summary(train_rows)
+        if summary:
+            print(summary)
     wall = time.perf_counter() - t0
     info["load_average_1min_end"] = _load_average()
     print(f"total {wall:.0f} s; 1-min load average at start {_fmt(info['load_average_1min_start'], '.1f')}, "

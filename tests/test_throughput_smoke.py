@@ -49,3 +49,45 @@ def test_throughput_smoke(throughput, tmp_path, monkeypatch):
     skipped = throughput.add_ratios(throughput.navix_suite(throughput.SMOKE))
     assert skipped and all(r["status"] == throughput.SKIPPED and r["steps_per_s"] is None for r in skipped)
     assert throughput.SKIPPED in throughput.format_table(skipped)
+
+
+# A tiny network and a 1-room world: the rows' code paths, not their speed (compiling PPO dominates).
+TINY_NET = dict(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
+
+
+def test_ppo_training_rows(throughput):
+    pytest.importorskip("optax")  # the `train` extra
+    from train.network import NetworkConfig
+
+    result = throughput.measure_ppo(8, 4, 1, task="goto_goal", room_counts=(1,), num_epochs=1, num_minibatches=1,
+                                    pool_size=16, network=NetworkConfig(**TINY_NET))
+    rows = [throughput.record("ppo", "ours", throughput.PPO_VIEW, 8, **result)]
+    assert rows[0]["steps_per_s"] > 0 and rows[0]["compile_s"] > 0
+    assert result["samples_per_update"] == 32 and 0 < result["rollout_frac"] < 1
+    assert all(result[k] > 0 for k in ("rollout_s", "learn_s", "refresh_s"))
+
+    try:
+        import stable_baselines3  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError:  # the `sb3` extra: its rows are skipped with a note, never an error
+        skipped = throughput.sb3_suite(throughput.SMOKE)
+        assert skipped and all(r["status"] == throughput.SKIPPED for r in skipped)
+    else:
+        sb3 = throughput.measure_sb3(2, 16, 1, 1, gru="distinct")
+        assert sb3["steps_per_s"] > 0 and sb3["samples_per_update"] == 32
+        assert sb3["rollout_s"] > 0 and sb3["learn_s"] > 0
+        rows.append(throughput.record("sb3", "sb3", throughput.SB3_VIEW, 2, **sb3))
+    throughput.add_ratios(rows)
+    assert rows[0]["ratio_vs_navix_doorkey8x8"] is None  # env ratios are for env rows only
+    if len(rows) == 2:
+        assert rows[0]["ratio_vs_sb3"] == pytest.approx(rows[0]["steps_per_s"] / rows[1]["steps_per_s"])
+        assert "x SB3" in throughput.training_summary(rows)
+    assert "ours" in throughput.format_training_table(rows)
+
+
+def test_sb3_skipped_without_torch(throughput, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    rows = throughput.sb3_suite(throughput.SMOKE)
+    assert rows and all(r["status"] == throughput.SKIPPED and r["steps_per_s"] is None for r in rows)
+    assert "skipped" in capsys.readouterr().err
+    assert throughput.SKIPPED in throughput.format_training_table(throughput.add_ratios(rows))
