@@ -1,8 +1,10 @@
-"""Env throughput, side by side: jaxgrid vs navix vs the original python `minigrid`.
+"""Env and PPO training throughput, side by side: jaxgrid vs navix vs the original python
+`minigrid`, and our PPO vs stable-baselines3's on minigrid.
 
-    python benchmarks/throughput.py            # full run (several minutes on 2 cores)
-    python benchmarks/throughput.py --quick    # < 2 minutes; what CI runs after the tests
+    python benchmarks/throughput.py            # full run (~20 minutes on 2 cores)
+    python benchmarks/throughput.py --quick    # a few minutes; what CI runs after the tests
     python benchmarks/throughput.py --json out.json --only jaxgrid navix
+    python benchmarks/throughput.py --quick --only ppo sb3   # the training rows alone
 
 Every JAX measurement goes through one harness (`time_jax_scan`): a jitted `lax.scan` of K
 steps over a vmapped batch, random actions drawn as one `randint` of shape (n,) per step
@@ -12,8 +14,15 @@ The carry (env state, last observation, reward sum, finished-episode count) is r
 XLA cannot drop the env or its observation as dead code.
 
 Extension point: a suite is a function `suite(cfg: BenchConfig) -> list[dict]` registered
-with `@register("name")`; each dict is one table row (see `record`). Later issues add PPO
-env-steps/s and population-throughput suites the same way.
+with `@register("name")`; each dict is one table row (see `record`).
+
+PPO training (suites `ppo` and `sb3`, their own table): ours is train/ppo.py's update, timed
+phase by phase (rollout, learning epochs, pool refresh; `measure_ppo`); the baseline is SB3's
+`PPO.learn` with a torch copy of the executor network on the real minigrid (`measure_sb3`;
+needs the `sb3` extra, else its rows are skipped with a note). Both use SPEC B4's
+hyperparameters and 4 epochs; the ratio is env-steps/s over the first SB3 row's. On one
+device by default; XLA_FLAGS=--xla_force_host_platform_device_count=2 runs ours sharded over
+two, as train/ppo.py is run on 2 cores.
 """
 
 from __future__ import annotations
@@ -25,7 +34,9 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 
@@ -60,6 +71,11 @@ class BenchConfig:
     ppo_updates: int = 3
     ppo_task: str = "all"
     ppo_pool_size: int = 4096
+    # host devices for ours (a mesh, as `train` shards): None = one per CPU core, the way train/ppo.py is
+    # run on a CPU (XLA_FLAGS=--xla_force_host_platform_device_count=2 on 2 cores; ~3x one device here).
+    # More devices than this process has: the ppo suite runs in a child process with that XLA flag,
+    # so the env rows keep one device.
+    ppo_devices: int | None = None
     # stable-baselines3: 16 envs x sb3_n_steps per update (the original: 1024), sb3_updates per timed repeat
     sb3_envs: int = 16
     sb3_n_steps: int = 1024
@@ -84,7 +100,7 @@ QUICK = BenchConfig(batch_sizes=(1, 64, 4096), steps_per_repeat=100_000, min_sca
                     ppo_envs=(1024,), ppo_updates=2, ppo_pool_size=1024,  # PPO compiles for ~1 minute
                     sb3_n_steps=128)  # the same 256-sample minibatches, shorter rollouts
 SMOKE = BenchConfig(batch_sizes=(8,), steps_per_repeat=80, min_scan=10, max_scan=10, repeats=1, pool_size=16,
-                    python_steps=20, python_repeats=1, ppo_envs=(8,), ppo_steps=4, ppo_updates=1, ppo_pool_size=16,
+                    python_steps=20, python_repeats=1, ppo_envs=(8,), ppo_steps=4, ppo_updates=1, ppo_pool_size=16, ppo_devices=1,
                     sb3_envs=2, sb3_n_steps=16, sb3_updates=1, sb3_repeats=1, sb3_variants=("distinct",))
 
 SKIPPED = "skipped (not installed)"
@@ -449,21 +465,46 @@ def ppo_suite(cfg: BenchConfig) -> list[dict]:
         import train.ppo  # noqa: F401
     except ImportError:  # the `train` extra
         return [record("ppo", _ppo_name(cfg), PPO_VIEW, n, status=SKIPPED) for n in cfg.ppo_envs]
+    want = cfg.ppo_devices
+    if want is None:
+        want = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
+    if want > len(jax.devices()) and jax.default_backend() == "cpu":
+        return _ppo_suite_in_child(cfg, want)
     rows = []
-    n_dev = len(jax.devices())
     for n in cfg.ppo_envs:
+        n_dev = want if n % want == 0 and (n * cfg.ppo_steps // 4) % want == 0 else 1
         try:
             result = measure_ppo(n, cfg.ppo_steps, cfg.ppo_updates, task=cfg.ppo_task, pool_size=cfg.ppo_pool_size,
-                                 num_devices=n_dev if n % n_dev == 0 else 1, seed=cfg.seed)
-            rows.append(record("ppo", _ppo_name(cfg), PPO_VIEW, n, **result))
+                                 num_devices=n_dev, seed=cfg.seed)
+            rows.append(record("ppo", _ppo_name(cfg, n_dev), PPO_VIEW, n, **result))
         except Exception as err:
-            rows.append(record("ppo", _ppo_name(cfg), PPO_VIEW, n, status=f"error: {type(err).__name__}: {err}"))
+            rows.append(record("ppo", _ppo_name(cfg, n_dev), PPO_VIEW, n, status=f"error: {type(err).__name__}: {err}"))
         _progress(rows[-1])
     return rows
 
 
-def _ppo_name(cfg: BenchConfig) -> str:
-    return f"ours: jax PPO, task {cfg.ppo_task}"
+def _ppo_name(cfg: BenchConfig, devices: int = 1) -> str:
+    return f"ours: jax PPO, task {cfg.ppo_task}, {devices} device{'s' if devices > 1 else ''}"
+
+
+def _ppo_suite_in_child(cfg: BenchConfig, devices: int) -> list[dict]:
+    """The ppo suite in a child process whose jax has `devices` host devices (XLA reads the flag at start)."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+    config = json.dumps(dict(dataclasses.asdict(cfg), ppo_devices=devices))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "ppo.json")
+        proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--ppo-child", out, config], env=env,
+                              stdout=subprocess.DEVNULL)  # its progress lines (stderr) pass through
+        if proc.returncode == 0 and os.path.exists(out):
+            with open(out) as f:
+                return json.load(f)
+    status = f"error: the {devices}-device child process exited with {proc.returncode}"
+    return [record("ppo", _ppo_name(cfg, devices), PPO_VIEW, n, status=status) for n in cfg.ppo_envs]
+
+
+def _config_from_json(text: str) -> BenchConfig:
+    return BenchConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(text).items()})
 
 
 # The stable-baselines3 baseline: what a user of the original would run. SB3's PPO with the
@@ -756,7 +797,7 @@ def _progress(row: dict) -> None:
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--quick", action="store_true", help="fewer steps and repeats, no 1024 batch (< 2 min)")
+    p.add_argument("--quick", action="store_true", help="fewer steps and repeats, no 1024 batch (a few minutes)")
     p.add_argument("--smoke", action="store_true", help=argparse.SUPPRESS)  # tiny config for the test
     p.add_argument("--json", metavar="PATH", help="write one JSON record per row")
     p.add_argument("--only", nargs="+", choices=sorted(SUITES), help="run only these suites")
@@ -775,6 +816,12 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
 
 
 def main(argv=None) -> list[dict]:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--ppo-child"]:  # internal: the ppo suite on more host devices (`_ppo_suite_in_child`)
+        rows = ppo_suite(_config_from_json(argv[2]))
+        with open(argv[1], "w") as f:
+            json.dump(rows, f)
+        return rows
     args = parse_args(argv)
     cfg = config_from_args(args)
     info = environment_info()
