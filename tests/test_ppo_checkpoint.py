@@ -3,6 +3,7 @@ resolution, and clear one-line errors for a bad --task or a missing/corrupt chec
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -53,6 +54,21 @@ def test_round_trip(tmp_path, state):
     assert NetworkConfig.from_dict(back.config["network"]) == CFG.network
     # without a target the params come back as the same nested dict of arrays
     assert_same_tree(ckpt.load(step_dir).params, params)
+
+
+def test_export_drops_the_optimiser_state_and_adds_meta(tmp_path, state):
+    params, _ = state
+    save(tmp_path / "run" / "ckpt", state, wall_s=3.0)
+    out = ckpt.export(tmp_path / "run", tmp_path / "shipped", {"command": "python train/ppo.py --task toggle"})
+    assert not (out / "opt_state").exists()
+    back = ckpt.load(tmp_path / "shipped")
+    assert_same_tree(back.params, params)
+    assert back.meta["command"].endswith("--task toggle") and back.meta["wall_s"] == 3.0 and back.meta["env_steps"] == 4096
+    assert ppo.PPOConfig.from_dict(back.config["ppo"]) == CFG
+    with pytest.raises(ckpt.CheckpointError, match="cannot resume"):
+        ckpt.load(tmp_path / "shipped", params_like=params, opt_state_like=state[1])
+    with pytest.raises(ckpt.CheckpointError, match="already holds"):
+        ckpt.export(tmp_path / "run", tmp_path / "shipped")
 
 
 def test_resolve_run_dir_ckpt_dir_step_dir_and_latest(tmp_path, state):
@@ -133,3 +149,28 @@ def test_bad_task_is_a_clear_usage_error(script):
     assert proc.returncode == 2
     assert "invalid choice: 'fly'" in proc.stderr and "goto_goal" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+SAVE_ON_TWO_DEVICES = """
+import sys, jax, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from train import checkpoint as ckpt
+from train.network import init_params
+assert jax.device_count() == 2
+_, params = init_params(jax.random.key(3))
+params = jax.device_put(params, NamedSharding(Mesh(np.array(jax.devices()), ("data",)), P()))
+ckpt.save(sys.argv[1], 4096, params, dict(network={}, ppo={}), dict(update=1))
+"""
+
+
+def test_a_checkpoint_saved_on_two_devices_loads_on_one(tmp_path):
+    # training runs data-parallel over 2 host devices; the committed models must load anywhere
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SAVE_ON_TWO_DEVICES, str(tmp_path / "ckpt")], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert jax.device_count() == 1
+    _, params = init_params(jax.random.key(3))
+    assert_same_tree(ckpt.load(tmp_path).params, params)  # structure from the checkpoint's metadata
+    like = jax.eval_shape(lambda: params)
+    assert_same_tree(ckpt.load(tmp_path, params_like=like).params, params)

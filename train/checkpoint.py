@@ -107,6 +107,19 @@ def latest_step_dir(run_dir: str | os.PathLike) -> Path | None:
     return steps[-1] if steps else None
 
 
+def _restore_target(tree):
+    """ShapeDtypeStructs to restore into. A leaf without a `jax.sharding.Sharding` goes to this
+    process's first device, so loading never depends on the device topology the checkpoint
+    was saved with (a model trained on 2 devices loads on 1, and the other way round)."""
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+
+    def leaf(x):
+        sharding = getattr(x, "sharding", None)
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding if isinstance(sharding, jax.sharding.Sharding) else device)
+
+    return jax.tree.map(leaf, tree)
+
+
 def load(path: str | os.PathLike, params_like=None, opt_state_like=None) -> Checkpoint:
     """Read a checkpoint. `params_like` / `opt_state_like` are trees of arrays or
     `jax.ShapeDtypeStruct`s giving the structure (and sharding) to restore into; without
@@ -116,14 +129,18 @@ def load(path: str | os.PathLike, params_like=None, opt_state_like=None) -> Chec
     step_dir = resolve(path)
     if opt_state_like is not None and not (step_dir / "opt_state").exists():
         raise CheckpointError(f"checkpoint at {step_dir} has no optimiser state (saved params-only), cannot resume")
-    abstract = lambda tree: None if tree is None else jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)  # noqa: E731
+    if params_like is None:  # the saved structure, read from the checkpoint's own metadata
+        try:
+            params_like = ocp.StandardCheckpointer().metadata(step_dir.absolute() / "params").item_metadata.tree
+        except Exception as e:
+            raise CheckpointError(f"corrupt or unreadable checkpoint at {step_dir}: no readable params metadata ({type(e).__name__})") from None
     items = dict(
-        params=ocp.args.StandardRestore(abstract(params_like)),
+        params=ocp.args.StandardRestore(_restore_target(params_like)),
         config=ocp.args.JsonRestore(),
         meta=ocp.args.JsonRestore(),
     )
     if opt_state_like is not None:
-        items["opt_state"] = ocp.args.StandardRestore(abstract(opt_state_like))
+        items["opt_state"] = ocp.args.StandardRestore(_restore_target(opt_state_like))
     try:
         restored = ocp.Checkpointer(ocp.CompositeCheckpointHandler()).restore(
             step_dir.absolute(), args=ocp.args.Composite(**items)
@@ -143,3 +160,16 @@ def load(path: str | os.PathLike, params_like=None, opt_state_like=None) -> Chec
     return Checkpoint(
         path=step_dir, params=params, config=config, meta=meta, opt_state=restored["opt_state"] if opt_state_like is not None else None
     )
+
+
+def export(src: str | os.PathLike, dst: str | os.PathLike, extra_meta: dict | None = None) -> Path:
+    """Copy the parameters of checkpoint `src` into a fresh run folder `dst` without the
+    optimiser state (a third of the size: what gets committed under checkpoints/), adding
+    `extra_meta` (e.g. the command that trained it) to its meta data."""
+    source = load(src)
+    dst = Path(dst)
+    if latest_step_dir(dst) is not None:
+        raise CheckpointError(f"{dst} already holds a checkpoint; remove it first")
+    meta = dict(source.meta, **(extra_meta or {}))
+    config = {k: v for k, v in source.config.items() if k != "format"}
+    return save(dst / CKPT_DIR, int(meta["env_steps"]), source.params, config, meta, max_to_keep=1)

@@ -1,0 +1,178 @@
+"""The paper's Tables 7-9 for the committed executors: every model on every subtask type.
+
+    python benchmarks/table8.py                      # print the table (1000 episodes a cell)
+    python benchmarks/table8.py --write-readme       # ... and write it into README.md and checkpoints/README.md
+    python benchmarks/table8.py --episodes 200 --json out/table8.json
+
+Each cell is `train/evaluate.py`'s greedy evaluation of one checkpoint on one task's fixed
+eval episodes (the same layouts for every model and for the oracle), so any cell can be
+reproduced with `python train/evaluate.py checkpoints/NAME --task TASK`. The oracle row is
+the breadth-first-search expert on the same episodes: the ceiling. Models whose checkpoint
+is not committed are left out with a note. Numbers are mean reward x 100 (paper: "%").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # `python benchmarks/table8.py`
+    sys.path.insert(0, str(ROOT))
+
+from train import checkpoint as ckpt  # noqa: E402
+from train import evaluate as ev  # noqa: E402
+
+CHECKPOINTS = ROOT / "checkpoints"
+SUBTASK_TASKS = ("goto_goal", "goto_object", "pickup", "toggle")
+COLUMNS = SUBTASK_TASKS + ("all",)
+
+# name -> (label, the task it is scored on in checkpoints/README.md, the paper's numbers per column)
+# Paper: Table 8 (experts and All, 1000 episodes; the ALL column from the original README),
+# Table 7 (pickup / toggle from scratch), Table 9 (distillation, mixed subtasks).
+MODELS = {
+    "goto_goal": ("Go to goal", "goto_goal", dict(goto_goal=86, goto_object=0, pickup=0, toggle=0, all=19)),
+    "goto_object": ("Go to object", "goto_object", dict(goto_goal=0, goto_object=72, pickup=0, toggle=0, all=17)),
+    "pickup": ("Pick up (scratch)", "pickup", dict(pickup=57, all=26)),
+    "pickup_ft": ("Pick up (ft from All)", "pickup", dict(goto_goal=0, goto_object=0, pickup=68, toggle=0, all=32)),
+    "toggle": ("Toggle (scratch)", "toggle", dict(toggle=47, all=27)),
+    "toggle_ft": ("Toggle (ft from All)", "toggle", dict(goto_goal=0, goto_object=0, pickup=0, toggle=65, all=47)),
+    "all": ("All", "all", dict(goto_goal=75, goto_object=65, pickup=59, toggle=58, all=65)),
+    "distilled_scratch": ("Distilled (random init)", "all", dict(goto_goal=86, goto_object=64, pickup=47, toggle=37, all=56)),
+    "distilled": ("Distilled (from All)", "all", dict(all=67)),
+}
+README_MARKERS = ("<!-- table8:start -->", "<!-- table8:end -->")
+CKPT_MARKERS = ("<!-- checkpoints:start -->", "<!-- checkpoints:end -->")
+
+
+def overall(rows: list[dict]) -> dict:
+    """The row that scores the whole evaluation: "overall" for a mix, else the single subtask."""
+    return next((r for r in rows if r["subtask"] == "overall"), rows[0])
+
+
+def evaluate_cell(policy: str, task: str, episodes: int, checkpoint=None) -> dict:
+    report = ev.evaluate(policy, task, episodes, checkpoint)
+    row = overall(report["rows"])
+    return dict(
+        task=task, episodes=episodes,
+        mean_reward_x100=round(row["reward_x100"], 2), reward_ci_x100=[round(x, 2) for x in row["reward_ci"]],
+        success_pct=round(row["success_pct"], 2), success_ci_pct=[round(x, 2) for x in row["success_ci"]],
+        mean_length_steps=round(row["mean_length"], 2),
+    )  # fmt: skip
+
+
+def run(names: list[str], episodes: int, log=print) -> tuple[list[dict], list[str]]:
+    """One record per (model, task) cell, the oracle first; and the names that were skipped."""
+    records, skipped = [], []
+    for task in COLUMNS + ("complex",):
+        t0 = time.perf_counter()
+        records.append(dict(model="oracle", label="Oracle (BFS, ceiling)", **evaluate_cell("oracle", task, episodes)))
+        log(f"oracle on {task}: {records[-1]['mean_reward_x100']:.1f} ({time.perf_counter() - t0:.0f} s)")
+    for name in names:
+        path = CHECKPOINTS / name
+        try:
+            restored = ckpt.load(path)
+        except ckpt.CheckpointError as e:
+            log(f"skipped {name}: {e}")
+            skipped.append(name)
+            continue
+        label, _, paper = MODELS.get(name, (name, None, {}))
+        tasks = ("complex",) if name == "complex" else COLUMNS
+        for task in tasks:
+            t0 = time.perf_counter()
+            cell = evaluate_cell("model", task, episodes, path)
+            paper_value = 43 if name == "complex" else paper.get(task)
+            records.append(
+                dict(model=name, label=label, paper_reward_x100=paper_value,
+                     trained_env_steps=int(restored.meta["env_steps"]), **cell)  # fmt: skip
+            )
+            log(f"{name} on {task}: {cell['mean_reward_x100']:.1f} ({time.perf_counter() - t0:.0f} s)")
+    return records, skipped
+
+
+def _cell(records, model, task) -> dict | None:
+    return next((r for r in records if r["model"] == model and r["task"] == task), None)
+
+
+def table8_markdown(records: list[dict], episodes: int) -> str:
+    """Rows = models, columns = subtask types: ours (paper)."""
+    head = "| model | " + " | ".join(c if c != "all" else "all (mix)" for c in COLUMNS) + " |"
+    lines = [head, "|---" * (len(COLUMNS) + 1) + "|"]
+    models = ["oracle"] + [m for m in MODELS if _cell(records, m, COLUMNS[0])]
+    for m in models:
+        cells = []
+        for task in COLUMNS:
+            r = _cell(records, m, task)
+            paper = r.get("paper_reward_x100") if r else None
+            text = "" if r is None else f"{r['mean_reward_x100']:.1f}"
+            cells.append(text + (f" ({paper})" if paper is not None else ""))
+        label = _cell(records, m, COLUMNS[0])["label"]
+        lines.append(f"| {'**' + label + '**' if m == 'oracle' else label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + f"\n\nMean reward x 100 over {episodes} fixed eval episodes per cell, greedy policy; the paper's number in brackets."
+
+
+def checkpoints_markdown(records: list[dict], episodes: int) -> str:
+    """One row per committed model: how it was made and its score on its own task next to the paper and the ceiling."""
+    lines = [
+        "| checkpoint | command | env steps | wall time | task | reward x100 [95% CI] | success % [95% CI] | paper | oracle |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in [m for m in MODELS if _cell(records, m, COLUMNS[0])] + (["complex"] if _cell(records, "complex", "complex") else []):
+        restored = ckpt.load(CHECKPOINTS / name)
+        task = "complex" if name == "complex" else MODELS[name][1]
+        r, o = _cell(records, name, task), _cell(records, "oracle", task)
+        command = restored.meta.get("command", "(not recorded)")
+        wall = restored.meta.get("total_wall_s", restored.meta.get("wall_s"))
+        paper = r["paper_reward_x100"]
+        lines.append(
+            f"| `{name}` | `{command}` | {restored.meta.get('total_env_steps', r['trained_env_steps']):,} | "
+            f"{'' if wall is None else f'{wall / 60:.0f} min'} | {task} | "
+            f"{r['mean_reward_x100']:.1f} [{r['reward_ci_x100'][0]:.1f}, {r['reward_ci_x100'][1]:.1f}] | "
+            f"{r['success_pct']:.1f} [{r['success_ci_pct'][0]:.1f}, {r['success_ci_pct'][1]:.1f}] | "
+            f"{'' if paper is None else paper} | {o['mean_reward_x100']:.1f} |"
+        )
+    return "\n".join(lines) + f"\n\n`train/evaluate.py` over {episodes} episodes (eval seed {ev.EVAL_SEED}), greedy."
+
+
+def replace_between(path: Path, markers: tuple[str, str], body: str):
+    text = path.read_text()
+    pattern = re.compile(re.escape(markers[0]) + ".*?" + re.escape(markers[1]), re.S)
+    if not pattern.search(text):
+        raise ValueError(f"{path} has no {markers[0]} ... {markers[1]} section to replace")
+    path.write_text(pattern.sub(lambda _: f"{markers[0]}\n{body}\n{markers[1]}", text))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="benchmarks/table8.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--models", default=",".join(list(MODELS) + ["complex"]), help="comma list of checkpoints/ names")
+    p.add_argument("--json", default=None, metavar="PATH", help="write one record per (model, task) cell")
+    p.add_argument("--write-readme", action="store_true", help="replace the tables in README.md and checkpoints/README.md")
+    args = p.parse_args(argv)
+    names = [n for n in args.models.split(",") if n]
+    unknown = [n for n in names if n not in MODELS and n != "complex"]
+    if unknown:
+        p.error(f"unknown model(s) {', '.join(unknown)}; choose from {', '.join(list(MODELS) + ['complex'])}")
+    if args.write_readme and args.episodes != 1000:
+        p.error("--write-readme publishes 1000-episode numbers only")
+    records, skipped = run(names, args.episodes, log=lambda s: print(s, file=sys.stderr))
+    table = table8_markdown(records, args.episodes)
+    print(table)
+    if skipped:
+        print(f"\nnot committed (skipped): {', '.join(skipped)}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(records, indent=1))
+    if args.write_readme:
+        replace_between(ROOT / "README.md", README_MARKERS, table)
+        replace_between(CHECKPOINTS / "README.md", CKPT_MARKERS, checkpoints_markdown(records, args.episodes))
+        print("wrote README.md and checkpoints/README.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
