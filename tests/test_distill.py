@@ -174,17 +174,22 @@ def test_successful_only_keeps_the_successful_episodes(teachers):
 # --- learning ------------------------------------------------------------------------
 
 
+def kl_and_agreement(params, data: D.Dataset) -> tuple[float, float]:
+    q = policy_probs(TINY_NET, params, data.obs).astype(np.float64)
+    p = data.probs.astype(np.float64)
+    kl = (p * (np.log(np.maximum(p, 1e-30)) - np.log(np.maximum(q, 1e-30)))).sum(-1).mean()
+    return float(kl), float((q.argmax(-1) == p.argmax(-1)).mean())
+
+
 def test_distillation_raises_agreement_well_above_chance(tmp_path, teachers, dataset):
     data, _ = dataset
-    cfg = CFG.replace(epochs=12, lr=1e-2, heldout=0.0)
+    cfg = CFG.replace(epochs=6, lr=1e-2, heldout=0.0)
     run = D.Run(tmp_path / "run", cfg, teachers.network, {}, log=lambda _: None)
     rows = np.arange(len(data), dtype=np.int32)
     learner0 = init_params(jax.random.key(7), TINY_NET)[1]
-    _, _, evaluate = D.make_learner(TINY_NET, cfg, rows.size)
-    batches = D.eval_batches(rows, 1024)
-    loss0, agree0 = map(float, evaluate(learner0, jax.device_put(data), *batches))
+    loss0, agree0 = kl_and_agreement(learner0, data)
     result = D.fit(run, learner0, data, rows, rows[:0], cfg.epochs, 0, jax.random.key(1))
-    loss1, agree1 = map(float, evaluate(result["params"], jax.device_put(data), *batches))
+    loss1, agree1 = kl_and_agreement(result["params"], data)
     labels = data.probs.argmax(-1)
     majority = np.bincount(labels, minlength=7).max() / labels.size  # the best constant policy
     assert loss1 < 0.5 * loss0, (loss0, loss1)
@@ -195,6 +200,7 @@ def test_distillation_raises_agreement_well_above_chance(tmp_path, teachers, dat
     assert restored.config["ppo"]["task"] == "all" and NetworkConfig.from_dict(restored.config["network"]) == TINY_NET
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(result["params"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    print(f"KL {loss0:.3f} -> {loss1:.3f}, agreement {agree0:.3f} -> {agree1:.3f} (majority {majority:.3f})")
 
 
 def test_dagger_labels_learner_states_with_the_right_teacher(teachers):

@@ -32,23 +32,26 @@ prints the samples per kind so the share is visible, and the filter is one flag 
 
 Hierarchical mode. The data is collected in training semantics (`hierarchical=False`),
 deliberately: there a `done` ends the episode, so every goto_object / toggle / pickup
-episode of a teacher ends with one sample whose label is the teacher's distribution at
-the moment it declares the subtask finished, mostly on `done`. That is exactly the decision
-the executor makes in hierarchical execution, and the observation carries no trace of the
-semantics (image, direction, mission), so the learner emits `done` there the same way.
-Collecting in hierarchical semantics instead would keep the episode going after `done`,
-in states after the subtask that no teacher was trained on, and label a tail of them with
-meaningless distributions (mostly more `done`). What hierarchical execution adds is the
-start of the second and later subtasks (a changed world, a frame stack carried over from
-the previous subtask); the teachers never saw those states, so no teacher rollout can cover
-them; DAgger is what moves the data towards the states the learner itself reaches.
+episode of a teacher ends with the step where the teacher chose `done`, labelled with its
+full distribution there: exactly the decision the executor makes in hierarchical execution
+when a subtask is finished, and the observation carries no trace of the semantics (image,
+direction, mission), so the learner emits `done` there the same way. (goto_goal episodes
+end on the goal, without `done`, in both semantics.) Collecting in hierarchical semantics
+instead would keep an episode going after its `done`, in post-subtask states that no
+teacher was trained for, and fill the data with labels of no use (mostly more `done`).
+What hierarchical execution adds is the start of the second and later subtasks of a plan
+(a changed world, a frame stack carried over from the previous subtask). Neither teacher
+rollouts nor these DAgger rounds (also one subtask per episode; they cover the learner's
+own mistakes) reach those states; DAgger over chained subtasks would need the plan loop of
+benchmarks/hierarchical.py and is not done here.
 
 The held-out split is by episode (consecutive frames of one episode are near duplicates),
 `--heldout` of them; its loss and the argmax agreement with the teacher are printed every
 epoch, and the parameters with the lowest held-out loss are checkpointed (the original's
-keep-best was broken, SPEC Part B 5.3). The minibatches are reshuffled every epoch (the
-original shuffled once), and the incomplete last batch is dropped as there. Only the
-actor's loss is trained; the critic's head receives no gradient (the original's too).
+keep-best was broken, SPEC Part B 5.3). One epoch is one jitted call (the minibatch loop
+runs inside it, on the dataset held on the device); the minibatches are reshuffled every
+epoch (the original shuffled once) and the incomplete last batch is dropped as there. Only
+the actor's loss is trained; the critic's head receives no gradient (the original's neither).
 
 Outputs in `--out` (default runs/distill-s<seed>, or runs/distill-ppo-s<seed> with
 --init-from): `ckpt/` the best parameters by held-out loss (of the last training phase,
@@ -384,25 +387,49 @@ def kl_divergence(teacher_probs: jax.Array, learner_logits: jax.Array) -> jax.Ar
     return jnp.sum(jax.scipy.special.xlogy(teacher_probs, teacher_probs) - teacher_probs * log_q, axis=-1)
 
 
-def make_optimizer(cfg: DistillConfig, steps_per_epoch: int) -> optax.GradientTransformation:
-    """Adam (PyTorch's defaults but the learning rate), lr x lr_decay after every epoch."""
-    schedule = optax.exponential_decay(cfg.lr, transition_steps=steps_per_epoch, decay_rate=cfg.lr_decay, staircase=True)
-    return optax.adam(learning_rate=schedule, eps=cfg.adam_eps)
+def epoch_lr(cfg: DistillConfig, epoch: int) -> float:
+    """The learning rate of epoch 1, 2, ...: lr x lr_decay per finished epoch (PyTorch's ExponentialLR)."""
+    return cfg.lr * cfg.lr_decay ** (epoch - 1)
 
 
-def make_learner(network: NetworkConfig, cfg: DistillConfig, n_train: int):
-    """(tx, train_epoch, evaluate) for a training set of `n_train` samples.
+def capacity(n: int) -> int:
+    """n rounded up to 2^k or 1.5 x 2^k (at least 256): padding costs at most a third of the memory.
 
-    train_epoch(params, opt_state, data, train_rows (n_train,), key) -> (params, opt_state,
-        {"loss", "agreement"} means over the epoch's minibatches): one jitted epoch, the
-        minibatches a `scan` over rows of a fresh permutation, gathered from the device dataset.
-    evaluate(params, data, rows (n_b, eval_batch), weight (n_b, eval_batch)) -> (loss, agreement).
+    The device dataset and its row lists are padded to this size, so the jitted learner
+    compiles once per size class instead of once per dataset size (DAgger rounds, tests)."""
+    n = max(int(n), 256)
+    shift = max(n.bit_length() - 2, 0)
+    return ((n + (1 << shift) - 1) >> shift) << shift
+
+
+def pad_rows(x: np.ndarray, size: int) -> np.ndarray:
+    return np.concatenate([x, np.zeros((size - x.shape[0],) + x.shape[1:], x.dtype)])
+
+
+@dataclasses.dataclass(frozen=True)
+class Learner:
+    """The learner's jitted functions for one (network, batch size, Adam eps); `make_learner`.
+
+    train_epoch(params, opt_state, data, train_rows, n_train, lr, key) -> (params, opt_state,
+        {"loss", "agreement"}: means over the epoch's minibatches). One epoch in one call: the
+        first n_train entries of train_rows (C,) int32 are the training split, shuffled afresh;
+        n_train // batch_size minibatches (the incomplete last one dropped) are gathered from
+        the device dataset inside a `fori_loop`, each one Adam step at learning rate `lr`.
+    evaluate(params, data, rows (n_b, b), weight (n_b, b)) -> (mean KL, mean agreement) over
+        the weighted rows (weight 0 = padding).
     """
+
+    tx: optax.GradientTransformation
+    train_epoch: callable
+    evaluate: callable
+
+
+@functools.lru_cache(maxsize=None)
+def make_learner(network: NetworkConfig, batch_size: int, adam_eps: float = 1e-8) -> Learner:
     model = ActorCritic(network)
-    steps = n_train // cfg.batch_size
-    if steps == 0:
-        raise ValueError(f"the training split has {n_train} samples, fewer than one batch of {cfg.batch_size}")
-    tx = make_optimizer(cfg, steps)
+    # the learning rate is a state entry set on every call: the schedule lives on the host and
+    # one compilation serves every dataset size class and epoch
+    tx = optax.inject_hyperparams(optax.adam)(learning_rate=0.0, eps=adam_eps)
 
     def loss_fn(params, batch: Dataset):
         logits = actor_logits(model, params, batch.obs, mission_table(model, params))
@@ -410,17 +437,22 @@ def make_learner(network: NetworkConfig, cfg: DistillConfig, n_train: int):
         return kl_divergence(batch.probs, logits).mean(), agree.mean()
 
     @functools.partial(jax.jit, donate_argnums=(0, 1))
-    def train_epoch(params, opt_state, data: Dataset, train_rows, key):
-        order = jax.random.permutation(key, train_rows)[: steps * cfg.batch_size].reshape(steps, cfg.batch_size)
+    def train_epoch(params, opt_state, data: Dataset, train_rows, n_train, lr, key):
+        c = train_rows.shape[0]
+        order = train_rows[jnp.argsort(jnp.where(jnp.arange(c) < n_train, jax.random.uniform(key, (c,)), 2.0))]
+        steps = n_train // batch_size
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
 
-        def minibatch(carry, rows):
-            params, opt_state = carry
+        def minibatch(i, carry):
+            params, opt_state, loss_sum, agree_sum = carry
+            rows = jax.lax.dynamic_slice(order, (i * batch_size,), (batch_size,))
             (loss, agree), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, take(data, rows))
             updates, opt_state = tx.update(grads, opt_state, params)
-            return (optax.apply_updates(params, updates), opt_state), (loss, agree)
+            return optax.apply_updates(params, updates), opt_state, loss_sum + loss, agree_sum + agree
 
-        (params, opt_state), (loss, agree) = jax.lax.scan(minibatch, (params, opt_state), order)
-        return params, opt_state, dict(loss=loss.mean(), agreement=agree.mean())
+        params, opt_state, loss, agree = jax.lax.fori_loop(0, steps, minibatch, (params, opt_state, 0.0, 0.0))
+        n = jnp.maximum(steps, 1)
+        return params, opt_state, dict(loss=loss / n, agreement=agree / n)
 
     @jax.jit
     def evaluate(params, data: Dataset, rows, weight):
@@ -437,18 +469,17 @@ def make_learner(network: NetworkConfig, cfg: DistillConfig, n_train: int):
         n = jnp.maximum(weight.sum(), 1.0)
         return loss / n, agree / n
 
-    return tx, train_epoch, evaluate
+    return Learner(tx, train_epoch, evaluate)
 
 
 def eval_batches(rows: np.ndarray, batch: int) -> tuple[np.ndarray, np.ndarray]:
-    """Rows padded to whole batches: (n_b, batch) rows and 0/1 weights."""
-    batch = max(1, min(batch, rows.size))
-    n_b = max(1, math.ceil(rows.size / batch))
-    padded = np.zeros(n_b * batch, np.int32)
-    padded[: rows.size] = rows
-    weight = np.zeros(n_b * batch, np.float32)
+    """Rows padded to `capacity(len(rows))` in whole batches: (n_b, b) rows and 0/1 weights."""
+    size = capacity(rows.size)
+    batch = min(batch, size)
+    size = -(-size // batch) * batch
+    weight = np.zeros(size, np.float32)
     weight[: rows.size] = 1.0
-    return padded.reshape(n_b, batch), weight.reshape(n_b, batch)
+    return pad_rows(rows.astype(np.int32), size).reshape(-1, batch), weight.reshape(-1, batch)
 
 
 # --- the host loop -------------------------------------------------------------------
@@ -490,24 +521,27 @@ def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, rou
     Returns {"params" (best), "last_params", "best_loss", "best_agreement", "best_epoch", "wall_s"}.
     Without a held-out split the training loss picks the best."""
     cfg = run.cfg
-    tx, train_epoch, evaluate = make_learner(run.network, cfg, train_rows.size)
     steps = train_rows.size // cfg.batch_size
-    device_data = jax.device_put(data)
-    train_dev = jnp.asarray(train_rows)
+    if steps == 0:
+        raise ValueError(f"the training split has {train_rows.size} samples, fewer than one batch of {cfg.batch_size}")
+    learner = make_learner(run.network, cfg.batch_size, cfg.adam_eps)
+    size = capacity(len(data))  # the data and the row list share one padded size: one compile per size class
+    device_data = jax.device_put(jax.tree.map(lambda x: pad_rows(x, size), data))
+    train_dev = jnp.asarray(pad_rows(train_rows.astype(np.int32), size))
     held = eval_batches(held_rows, cfg.eval_batch) if held_rows.size else None
     params = jax.tree.map(jnp.array, params)  # a copy: train_epoch donates its inputs
-    opt_state = tx.init(params)
+    opt_state = learner.tx.init(params)
     best = dict(best_loss=math.inf, best_agreement=float("nan"), best_epoch=0, params=None)
     t0 = time.perf_counter()
     for epoch in range(1, epochs + 1):
         t = time.perf_counter()
         key, k_epoch = jax.random.split(key)
-        lr = cfg.lr * cfg.lr_decay ** (epoch - 1)
-        params, opt_state, m = train_epoch(params, opt_state, device_data, train_dev, k_epoch)
+        lr = epoch_lr(cfg, epoch)
+        params, opt_state, m = learner.train_epoch(params, opt_state, device_data, train_dev, train_rows.size, lr, k_epoch)
         m = jax.device_get(m)
         dt = time.perf_counter() - t
         if held is not None:
-            h_loss, h_agree = map(float, jax.device_get(evaluate(params, device_data, *held)))
+            h_loss, h_agree = map(float, jax.device_get(learner.evaluate(params, device_data, *held)))
         else:
             h_loss, h_agree = float("nan"), float("nan")
         if not np.isfinite(m["loss"]) or (held is not None and not np.isfinite(h_loss)):
