@@ -37,6 +37,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 
@@ -100,7 +101,8 @@ QUICK = BenchConfig(batch_sizes=(1, 64, 4096), steps_per_repeat=100_000, min_sca
                     ppo_envs=(1024,), ppo_updates=2, ppo_pool_size=1024,  # PPO compiles for ~1 minute
                     sb3_n_steps=128)  # the same 256-sample minibatches, shorter rollouts
 SMOKE = BenchConfig(batch_sizes=(8,), steps_per_repeat=80, min_scan=10, max_scan=10, repeats=1, pool_size=16,
-                    python_steps=20, python_repeats=1, ppo_envs=(8,), ppo_steps=4, ppo_updates=1, ppo_pool_size=16, ppo_devices=1,
+                    python_steps=20, python_repeats=1, ppo_envs=(8,), ppo_steps=4, ppo_updates=1, ppo_pool_size=16,
+                    ppo_devices=1,
                     sb3_envs=2, sb3_n_steps=16, sb3_updates=1, sb3_repeats=1, sb3_variants=("distinct",))
 
 SKIPPED = "skipped (not installed)"
@@ -494,13 +496,20 @@ def _ppo_suite_in_child(cfg: BenchConfig, devices: int) -> list[dict]:
     config = json.dumps(dict(dataclasses.asdict(cfg), ppo_devices=devices))
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "ppo.json")
-        proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--ppo-child", out, config], env=env,
-                              stdout=subprocess.DEVNULL)  # its progress lines (stderr) pass through
+        cmd = [sys.executable, os.path.abspath(__file__), "--ppo-child", out, config, str(os.getpid())]
+        proc = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL)  # its progress lines (stderr) pass through
         if proc.returncode == 0 and os.path.exists(out):
             with open(out) as f:
                 return json.load(f)
     status = f"error: the {devices}-device child process exited with {proc.returncode}"
     return [record("ppo", _ppo_name(cfg, devices), PPO_VIEW, n, status=status) for n in cfg.ppo_envs]
+
+
+def _exit_when_orphaned(parent: int) -> None:
+    """In the child: end it if the parent dies (e.g. killed by a timeout), rather than run on alone."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
 
 
 def _config_from_json(text: str) -> BenchConfig:
@@ -761,7 +770,8 @@ def training_summary(rows: list[dict]) -> str | None:
     sb3 = [r for r in rows if r["suite"] == "sb3" and r["steps_per_s"]]
     if ours is None or not sb3:
         return None
-    parts = [f"{ours['steps_per_s'] / r['steps_per_s']:.1f}x SB3 with the {SB3_GRU.get(r.get('gru'), '?')}" for r in sb3]
+    parts = [f"{ours['steps_per_s'] / r['steps_per_s']:.1f}x SB3 with the {SB3_GRU.get(r.get('gru'), '?')}"
+             for r in sb3]
     return (f"PPO training env-steps/s, ours ({ours['n_envs']} envs x {ours['scan_steps']} steps) / SB3 "
             f"({sb3[0]['n_envs']} envs x {sb3[0]['scan_steps']} steps): " + "; ".join(parts))
 
@@ -818,6 +828,7 @@ def config_from_args(args: argparse.Namespace) -> BenchConfig:
 def main(argv=None) -> list[dict]:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--ppo-child"]:  # internal: the ppo suite on more host devices (`_ppo_suite_in_child`)
+        threading.Thread(target=_exit_when_orphaned, args=(int(argv[3]),), daemon=True).start()
         rows = ppo_suite(_config_from_json(argv[2]))
         with open(argv[1], "w") as f:
             json.dump(rows, f)
@@ -836,17 +847,16 @@ def main(argv=None) -> list[dict]:
         print(f"warning: 1-min load average {load:.1f} on {os.cpu_count()} CPUs: other work shares the machine, "
               f"timings will be low and noisy", flush=True)
     t0 = time.perf_counter()
-    rows = []
-    for name in args.only or DEFAULT_SUITES:
-        rows.extend(SUITES[name](cfg))
-    add_ratios(rows)
-    env_rows = [r for r in rows if r["suite"] not in PPO_SUITES]
-    train_rows = [r for r in rows if r["suite"] in PPO_SUITES]
+    names = args.only or DEFAULT_SUITES
+    # the env table first, then the training suites (the slow ones): a run cut short still shows the env rows
+    env_rows = [row for name in names if name not in PPO_SUITES for row in SUITES[name](cfg)]
     if env_rows:
-        print(format_table(env_rows))
+        print(format_table(add_ratios(env_rows)), flush=True)
+    train_rows = [row for name in names if name in PPO_SUITES for row in SUITES[name](cfg)]
+    rows = add_ratios(env_rows + train_rows)
     if train_rows:
-        print(("\n" if env_rows else "") + "PPO training (4 epochs; SB3: minibatches of 256, ours: 4 per epoch; times per update, "
-              "median; start-up = compile or model build + first update, untimed):")
+        print(("\n" if env_rows else "") + "PPO training (4 epochs; SB3: minibatches of 256, ours: 4 per epoch; "
+              "times per update, median; start-up = compile or model build + first update, untimed):")
         print(format_training_table(train_rows))
         summary = training_summary(train_rows)
         if summary:
