@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
+import signal
 
 import jax
 import numpy as np
@@ -123,6 +125,24 @@ def test_init_from_fine_tunes_the_checkpoint(run, tmp_path):
     dist = lambda a, b: max(float(np.abs(np.asarray(x) - np.asarray(y)).max())  # noqa: E731
                             for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
     assert dist(tuned.params, source) < 0.1 < dist(tuned.params, fresh)
+
+
+def test_sigterm_stops_after_the_update_with_a_checkpoint(run, tmp_path):
+    out, _, _ = run
+    copy = tmp_path / "killed"
+    shutil.copytree(out, copy)
+    start = ckpt.load(copy).meta["update"]
+    lines = []
+
+    def log(line):  # a `kill` arriving right after the first resumed update
+        lines.append(line)
+        if "return100" in line and not any("SIGTERM" in x for x in lines):
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    train(TINY, copy, resume=True, log=log, log_seconds=0.0)
+    assert any("SIGTERM" in line for line in lines), lines
+    assert ckpt.load(copy).meta["update"] == start + 1
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is put back
 
 
 def test_nonfinite_loss_names_the_update():

@@ -38,6 +38,7 @@ import functools
 import json
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -574,6 +575,14 @@ def _save(out: Path, cfg: PPOConfig, runner: Runner, wall_s: float):
     ckpt.save(out / ckpt.CKPT_DIR, update * cfg.batch_size, runner.params, config, meta, opt_state=runner.opt_state)
 
 
+def _install_sigterm(handler):
+    """Set the SIGTERM handler and return the previous one (a no-op off the main thread)."""
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # signal only works in the main thread
+        return None
+
+
 def train(
     cfg: PPOConfig,
     out: str | os.PathLike,
@@ -653,10 +662,17 @@ def train(
     last_log = last_ckpt = t_start
     done_updates, timed_steps, timed_s = start_update, 0, 0.0
     stop_at = cfg.num_updates if stop_after_updates is None else min(cfg.num_updates, start_update + stop_after_updates)
+    # SIGTERM (a `kill`, a scheduler's preemption) ends the run after the current update with a
+    # checkpoint, like the time limit; restored on the way out
+    stop_requested = []
+    previous_handler = _install_sigterm(lambda *_: stop_requested.append(True))
     try:
         while done_updates < stop_at:
             if time_limit_s is not None and time.perf_counter() - t_start >= time_limit_s:
                 log(f"[{cfg.task}] time limit reached after {done_updates - start_update} updates")
+                break
+            if stop_requested:
+                log(f"[{cfg.task}] SIGTERM: stopping after {done_updates - start_update} updates")
                 break
             n = min(updates_per_call, stop_at - done_updates)
             t0 = time.perf_counter()
@@ -687,6 +703,8 @@ def train(
             last_metrics = {k: float(v[-1]) for k, v in metrics.items()}
     finally:
         csv_file.close()
+        if previous_handler is not None:
+            _install_sigterm(previous_handler)
     wall = wall0 + time.perf_counter() - t_start
     if done_updates > start_update or not resume:
         _save(out, cfg, runner, wall)
