@@ -470,8 +470,10 @@ def ppo_suite(cfg: BenchConfig) -> list[dict]:
     want = cfg.ppo_devices
     if want is None:
         want = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
-    if want > len(jax.devices()) and jax.default_backend() == "cpu":
-        return _ppo_suite_in_child(cfg, want)
+    if want > len(jax.devices()):
+        if jax.default_backend() == "cpu" and not os.environ.get(PPO_CHILD_ENV):
+            return _ppo_suite_in_child(cfg, want)
+        want = len(jax.devices())
     rows = []
     for n in cfg.ppo_envs:
         n_dev = want if n % want == 0 and (n * cfg.ppo_steps // 4) % want == 0 else 1
@@ -485,6 +487,9 @@ def ppo_suite(cfg: BenchConfig) -> list[dict]:
     return rows
 
 
+PPO_CHILD_ENV = "JAXGRID_THROUGHPUT_PPO_CHILD"
+
+
 def _ppo_name(cfg: BenchConfig, devices: int = 1) -> str:
     return f"ours: jax PPO, task {cfg.ppo_task}, {devices} device{'s' if devices > 1 else ''}"
 
@@ -493,6 +498,7 @@ def _ppo_suite_in_child(cfg: BenchConfig, devices: int) -> list[dict]:
     """The ppo suite in a child process whose jax has `devices` host devices (XLA reads the flag at start)."""
     env = dict(os.environ)
     env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+    env[PPO_CHILD_ENV] = "1"  # no grandchild, whatever devices the child gets
     config = json.dumps(dict(dataclasses.asdict(cfg), ppo_devices=devices))
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "ppo.json")
