@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxgrid.missions import KIND_NAMES, MISSION_KIND
+from jaxgrid.missions import KIND_NAMES
 from train import checkpoint as ckpt
 from train import distill as D
 from train import evaluate as ev

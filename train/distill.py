@@ -308,7 +308,7 @@ def draw_layouts(cfg: DistillConfig, key: jax.Array, per_kind: int):
     else:  # pragma: no cover (a kind is drawn with probability 1/4 per layout)
         raise RuntimeError("could not draw layouts of every subtask kind")
     blocks = [
-        jax.tree.map(lambda *xs: jnp.concatenate(xs), *[jax.tree.map(lambda x: x[rows], layout) for rows, layout in picked[k]])
+        jax.tree.map(lambda *xs: jnp.concatenate(xs), *[take(layout, rows) for rows, layout in picked[k]])
         for k in range(NUM_KINDS)
     ]
     return stack_trees([b[0] for b in blocks]), stack_trees([b[1] for b in blocks])
@@ -504,7 +504,8 @@ class Run:
         return time.perf_counter() - self.t_start
 
     def config(self) -> dict:
-        return dict(network=self.network.to_dict(), ppo=dict(task="all"), distill=dict(self.cfg.to_dict(), **self.extra))
+        distill = dict(self.cfg.to_dict(), **self.extra)
+        return dict(network=self.network.to_dict(), ppo=dict(task="all"), distill=distill)
 
     def save(self, folder: str, params, meta: dict, opt_state=None, max_to_keep: int = 1) -> Path:
         meta = dict(meta, samples_seen=self.samples_seen, wall_s=round(self.wall_s, 2), jax_version=jax.__version__)
@@ -537,7 +538,9 @@ def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, rou
         t = time.perf_counter()
         key, k_epoch = jax.random.split(key)
         lr = epoch_lr(cfg, epoch)
-        params, opt_state, m = learner.train_epoch(params, opt_state, device_data, train_dev, train_rows.size, lr, k_epoch)
+        params, opt_state, m = learner.train_epoch(
+            params, opt_state, device_data, train_dev, train_rows.size, lr, k_epoch
+        )
         m = jax.device_get(m)
         dt = time.perf_counter() - t
         if held is not None:
@@ -554,10 +557,12 @@ def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, rou
         improved = score < best["best_loss"]
         if improved:
             # a copy: `params` is donated to the next epoch
-            best = dict(best_loss=score, best_agreement=h_agree, best_epoch=epoch, params=jax.tree.map(jnp.array, params))
+            params_copy = jax.tree.map(jnp.array, params)
+            best = dict(best_loss=score, best_agreement=h_agree, best_epoch=epoch, params=params_copy)
             run.save(
                 ckpt.CKPT_DIR, best["params"],
-                dict(round=round_, epoch=epoch, heldout_loss=h_loss, heldout_agreement=h_agree, train_loss=float(m["loss"])),
+                dict(round=round_, epoch=epoch, heldout_loss=h_loss, heldout_agreement=h_agree,
+                     train_loss=float(m["loss"])),
             )  # fmt: skip
         sps = steps * cfg.batch_size / dt
         run.write_row(
@@ -576,7 +581,8 @@ def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, rou
         if epoch % 25 == 0 or epoch == epochs:
             plot_curve(run.csv_path, run.out / "curve.png")
     last = run.save(
-        "last", params, dict(round=round_, epoch=epochs, heldout_loss=h_loss, heldout_agreement=h_agree), opt_state=opt_state
+        "last", params, dict(round=round_, epoch=epochs, heldout_loss=h_loss, heldout_agreement=h_agree),
+        opt_state=opt_state,
     )  # fmt: skip
     best.update(last_params=params, last_path=str(last), wall_s=time.perf_counter() - t0)
     return best
@@ -622,7 +628,9 @@ def _stats_lines(stats: dict, who: str) -> list[str]:
     lines = [f"{'subtask':<12} {'episodes':>8} {'success %':>9} {'reward x100':>11} {'samples':>9}"]
     for kind in KIND_NAMES:
         s = stats[kind]
-        lines.append(f"{kind:<12} {s['episodes']:>8} {100 * s['success']:>9.1f} {s['reward_x100']:>11.1f} {s['samples']:>9,}")
+        lines.append(
+            f"{kind:<12} {s['episodes']:>8} {100 * s['success']:>9.1f} {s['reward_x100']:>11.1f} {s['samples']:>9,}"
+        )
     lines.append(f"{who}: {stats['env_steps']:,} env steps in {stats['wall_s']:.1f} s")
     return lines
 
@@ -660,7 +668,9 @@ def distill(
         f"({np.unique(data.episode[held_rows]).size} episodes)")  # fmt: skip
     summary = dict(
         config=cfg.to_dict(), teachers=dict(zip(KIND_NAMES, teachers.paths)), init_from=init_from,
-        teacher_dataset=dict(stats, samples=len(data), train_samples=int(train_rows.size), heldout_samples=int(held_rows.size)),
+        teacher_dataset=dict(
+            stats, samples=len(data), train_samples=int(train_rows.size), heldout_samples=int(held_rows.size)
+        ),
         rounds=[],
     )  # fmt: skip
     result = fit(run, params, data, train_rows, held_rows, cfg.epochs, 0, k_fit)
@@ -730,18 +740,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--init-from", default=None, metavar="CKPT", help="learner starts from these parameters (e.g. checkpoints/all); default random init")
     p.add_argument("--dagger", action="store_true", help="after the teacher-data training, run --rounds DAgger rounds")
     p.add_argument("--rounds", type=int, default=3, help="DAgger rounds (with --dagger; default 3)")
-    p.add_argument("--episodes", type=int, default=d.episodes, help="teacher episodes per subtask kind")
+    p.add_argument("--episodes", type=int, default=d.episodes, help=f"teacher episodes per subtask kind (default {d.episodes})")
     p.add_argument("--dagger-episodes", type=int, default=None, help="learner episodes per kind per round (default --episodes)")
-    p.add_argument("--epochs", type=int, default=d.epochs)
+    p.add_argument("--epochs", type=int, default=d.epochs, help=f"learner epochs on the teacher data (default {d.epochs})")
     p.add_argument("--dagger-epochs", type=int, default=None, help="epochs per DAgger round (default --epochs)")
-    p.add_argument("--batch-size", type=int, default=d.batch_size)
-    p.add_argument("--lr", type=float, default=d.lr)
-    p.add_argument("--lr-decay", type=float, default=d.lr_decay, help="learning-rate factor per epoch")
-    p.add_argument("--heldout", type=float, default=d.heldout, help="fraction of episodes held out")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"minibatch size (default {d.batch_size})")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"Adam learning rate of the first epoch (default {d.lr})")
+    p.add_argument("--lr-decay", type=float, default=d.lr_decay, help=f"learning-rate factor per epoch (default {d.lr_decay})")
+    p.add_argument("--heldout", type=float, default=d.heldout, help=f"fraction of episodes held out (default {d.heldout})")
     p.add_argument("--successful-only", action="store_true", help="keep only the teachers' successful episodes (the original's filter)")
-    p.add_argument("--num-envs", type=int, default=d.num_envs, help="envs per subtask kind run side by side")
+    p.add_argument("--num-envs", type=int, default=d.num_envs, help=f"envs per subtask kind run side by side (default {d.num_envs})")
     p.add_argument("--rooms", default=None, help="room counts, e.g. 1 or 2,3,4 (default: the subtask worlds')")
-    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--seed", type=int, default=d.seed, help=f"data, split and init seed (default {d.seed})")
     p.add_argument("--out", default=None, help="run directory (default runs/distill[-ppo]-s<seed>)")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the summary here")
     return p.parse_args(argv)
