@@ -33,10 +33,13 @@ COLUMNS = SUBTASK_TASKS + ("all",)
 
 # name -> (label, the task it is scored on in checkpoints/README.md, the paper's numbers per column)
 # Paper: Table 8 (experts and All, 1000 episodes; the ALL column from the original README),
-# Table 7 (pickup / toggle from scratch), Table 9 (distillation, mixed subtasks).
+# Table 7 (pickup / toggle from scratch), Table 9 (distillation, mixed subtasks). The paper's go-to
+# experts were trained from scratch ("no gain from fine-tuning"); their numbers stand beside ours either way.
 MODELS = {
     "goto_goal": ("Go to goal", "goto_goal", dict(goto_goal=86, goto_object=0, pickup=0, toggle=0, all=19)),
     "goto_object": ("Go to object", "goto_object", dict(goto_goal=0, goto_object=72, pickup=0, toggle=0, all=17)),
+    "goto_goal_ft": ("Go to goal (ft from All)", "goto_goal", dict(goto_goal=86, goto_object=0, pickup=0, toggle=0, all=19)),
+    "goto_object_ft": ("Go to object (ft from All)", "goto_object", dict(goto_goal=0, goto_object=72, pickup=0, toggle=0, all=17)),
     "pickup": ("Pick up (scratch)", "pickup", dict(pickup=57, all=26)),
     "pickup_ft": ("Pick up (ft from All)", "pickup", dict(goto_goal=0, goto_object=0, pickup=68, toggle=0, all=32)),
     "toggle": ("Toggle (scratch)", "toggle", dict(toggle=47, all=27)),
