@@ -44,8 +44,9 @@ class Checkpoint:
 
 
 def _quiet_orbax():
-    # orbax logs every save/restore at INFO through absl; a training log should not drown in it
-    logging.getLogger("absl").setLevel(logging.WARNING)
+    # orbax logs every save/restore at INFO and warns (through absl) that a sub-item has no
+    # step-level metadata file when `load` reads the params' metadata: noise in a training log
+    logging.getLogger("absl").setLevel(logging.ERROR)
 
 
 def save(

@@ -91,10 +91,11 @@ from train import evaluate as ev
 from train.network import ActorCritic, NetworkConfig
 
 # The CLI names of the teachers and the committed checkpoints they default to (SPEC Part B
-# 5.1: the fine-tuned pickup and toggle experts were the paper's teachers).
+# 5.1: the fine-tuned pickup and toggle experts were the paper's teachers; ours are all four
+# fine-tuned from `all`, see checkpoints/README.md).
 DEFAULT_TEACHERS = {
-    "goto_goal": "checkpoints/goto_goal",
-    "goto_object": "checkpoints/goto_object",
+    "goto_goal": "checkpoints/goto_goal_ft",
+    "goto_object": "checkpoints/goto_object_ft",
     "pickup": "checkpoints/pickup_ft",
     "toggle": "checkpoints/toggle_ft",
 }

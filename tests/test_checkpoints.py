@@ -1,0 +1,48 @@
+"""The committed checkpoints reproduce the numbers checkpoints/README.md reports for them.
+
+benchmarks/table8.py writes that table from `train/evaluate.py`; re-running the evaluation
+on the same fixed eval episodes must land inside the reported 95% interval (it is greedy and
+deterministic, so it normally matches to the digit; the interval leaves room for a
+different CPU's float rounding flipping a few argmaxes)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from train import evaluate as ev
+
+ROOT = Path(__file__).resolve().parent.parent
+ROW = re.compile(
+    r"^\| `(?P<name>\w+)` \|.*\| (?P<task>\w+) \| (?P<mean>[\d.]+) \[(?P<lo>[\d.]+), (?P<hi>[\d.]+)\] \|", re.M
+)
+EPISODES = re.compile(r"`train/evaluate.py` over (\d+) episodes")
+# the cheapest rows to re-run in CI (short episodes); the rest are reproduced by benchmarks/table8.py
+CHECKED = ("goto_goal", "all")
+
+
+def readme_rows() -> dict[str, dict]:
+    text = (ROOT / "checkpoints" / "README.md").read_text()
+    return {m["name"]: m.groupdict() for m in ROW.finditer(text)}
+
+
+def test_readme_reports_every_committed_checkpoint():
+    rows = readme_rows()
+    committed = sorted(p.name for p in (ROOT / "checkpoints").iterdir() if (p / "ckpt").is_dir())
+    assert committed, "no checkpoints committed under checkpoints/"
+    assert sorted(rows) == committed
+
+
+@pytest.mark.parametrize("name", CHECKED)
+def test_evaluate_reproduces_the_readme_number(name):
+    rows = readme_rows()
+    if name not in rows:
+        pytest.fail(f"checkpoints/README.md has no row for {name}")
+    episodes = int(EPISODES.search((ROOT / "checkpoints" / "README.md").read_text()).group(1))
+    row = rows[name]
+    report = ev.evaluate("model", row["task"], episodes, ROOT / "checkpoints" / name)
+    got = next((r for r in report["rows"] if r["subtask"] == "overall"), report["rows"][0])
+    assert float(row["lo"]) <= got["reward_x100"] <= float(row["hi"]), (got["reward_x100"], row)
+    assert got["reward_ci"][0] <= float(row["mean"]) <= got["reward_ci"][1]
