@@ -20,7 +20,7 @@ ROW = re.compile(
 )
 EPISODES = re.compile(r"`train/evaluate.py` over (\d+) episodes")
 # the cheapest rows to re-run in CI (short episodes); the rest are reproduced by benchmarks/table8.py
-CHECKED = ("goto_goal", "all")
+CHECKED = ("goto_goal_ft", "all")
 
 
 def readme_rows() -> dict[str, dict]:
