@@ -412,9 +412,8 @@ def measure_ppo(num_envs: int, num_steps: int = 16, updates: int = 3, *, task: s
                 num_minibatches: int = 4, pool_size: int = 4096, num_devices: int = 1, seed: int = 0,
                 network=None, room_counts: tuple[int, ...] | None = None) -> dict:
     """Our PPO (train/ppo.py's `make_update`: the paper's network, SPEC B4 hyperparameters)
-    at `num_envs` x `num_steps` samples per update, timed phase by phase like
-    `train.ppo.benchmark_training`: after an untimed compile-and-warm-up update, `updates`
-    timed updates of rollout (env steps + inference + bootstrap + GAE), learn (epochs x
+    at `num_envs` x `num_steps` samples per update, timed phase by phase: after an untimed
+    compile-and-warm-up update, `updates` timed updates of rollout (env steps + inference + bootstrap + GAE), learn (epochs x
     minibatches of Adam steps) and the pool refresh (256 fresh layouts; the training loop
     does it after every update); the record holds each phase's median and
     steps_per_s = samples per update / the sum of the medians. compile_s is the start-up:

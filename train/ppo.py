@@ -715,58 +715,6 @@ def train(
     return last_metrics
 
 
-# --- benchmark hook ------------------------------------------------------------------
-
-
-def benchmark_training(
-    num_envs: int = 1024, num_steps: int = 16, task: str = "all", updates: int = 3, num_minibatches: int = 4,
-    num_epochs: int = 4, seed: int = 0,
-) -> dict:  # fmt: skip
-    """PPO training throughput with the paper's network (for benchmarks/throughput.py).
-
-    Times the three jitted phases of an update separately, median over `updates` calls after
-    a compile-and-warm-up call: the rollout (env steps + inference + truncation bootstrap +
-    GAE), the learning phase (epochs x minibatches of Adam steps) and the pool refresh.
-    env_steps_per_s = samples per update / (rollout_s + update_s + refresh_s): the training
-    loop's rate without logging or checkpoints (the fused `run_updates` does the same work).
-    """
-    cfg = PPOConfig(
-        task=task, num_envs=num_envs, num_steps=num_steps, num_minibatches=num_minibatches, num_epochs=num_epochs,
-        seed=seed, pool_size=min(4096, 4 * num_envs), pool_refresh=min(256, 4 * num_envs),
-    )  # fmt: skip
-    fns = make_update(cfg)
-    t0 = time.perf_counter()
-    runner = fns.init_runner(jax.random.key(seed))
-    roll_j, learn_j = jax.jit(fns.rollout), jax.jit(fns.learn)
-    r, traj, adv, ret, _ = jax.block_until_ready(roll_j(runner))
-    r, _ = jax.block_until_ready(learn_j(r, traj, adv, ret))
-    compile_s = time.perf_counter() - t0
-    times: dict[str, list[float]] = {"rollout_s": [], "update_s": [], "refresh_s": []}
-    for _ in range(updates):
-        t = time.perf_counter()
-        r, traj, adv, ret, _ = jax.block_until_ready(roll_j(r))
-        times["rollout_s"].append(time.perf_counter() - t)
-        t = time.perf_counter()
-        r, _ = jax.block_until_ready(learn_j(r, traj, adv, ret))
-        times["update_s"].append(time.perf_counter() - t)
-        t = time.perf_counter()
-        r = jax.block_until_ready(fns.refresh_runner(r))
-        times["refresh_s"].append(time.perf_counter() - t)
-    med = {k: float(np.median(v)) for k, v in times.items()}
-    return dict(
-        env_steps_per_s=cfg.batch_size / sum(med.values()),
-        **med,
-        compile_s=compile_s,
-        num_envs=num_envs,
-        num_steps=num_steps,
-        samples_per_update=cfg.batch_size,
-        minibatch_size=cfg.minibatch_size,
-        num_epochs=num_epochs,
-        task=task,
-        devices=1,
-    )
-
-
 # --- CLI -----------------------------------------------------------------------------
 
 
