@@ -87,6 +87,7 @@ import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import checkpoint as ckpt
+from train import curves
 from train import evaluate as ev
 from train.network import ActorCritic, NetworkConfig
 
@@ -591,38 +592,27 @@ def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, rou
 
 def plot_curve(csv_path: Path, png_path: Path):
     """Train and held-out KL (log scale) and argmax agreement against epochs (all rounds in sequence)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with open(csv_path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    col = curves.read_columns(csv_path)
+    if col is None:
         return
-    col = lambda k: np.array([float(r[k]) for r in rows])  # noqa: E731
-    x = np.arange(1, len(rows) + 1)
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
-    a.plot(x, col("train_loss"), label="train KL")
-    a.plot(x, col("heldout_loss"), label="held-out KL")
+    x = np.arange(1, len(col["round"]) + 1)
+    fig, (a, b) = curves.new_figure(2, (11, 4))
+    a.plot(x, col["train_loss"], label="train KL")
+    a.plot(x, col["heldout_loss"], label="held-out KL")
     a.set_yscale("log")
     a.set_title("KL(teacher || learner)")
-    b.plot(x, 100 * col("train_agreement"), label="train")
-    b.plot(x, 100 * col("heldout_agreement"), label="held-out")
+    b.plot(x, 100 * col["train_agreement"], label="train")
+    b.plot(x, 100 * col["heldout_agreement"], label="held-out")
     b.set_ylim(0, 100)
     b.set_title("argmax agreement with the teacher, %")
-    rounds = col("round")
+    rounds = col["round"]
     for ax in (a, b):
         for i in np.flatnonzero(np.diff(rounds)):
             ax.axvline(i + 1.5, color="grey", lw=0.8, ls="--")
         ax.set_xlabel("epoch (DAgger rounds in sequence)")
         ax.legend()
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    tmp = png_path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, png_path)
+    curves.save_png(fig, png_path)
 
 
 def _stats_lines(stats: dict, who: str) -> list[str]:

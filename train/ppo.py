@@ -58,6 +58,7 @@ import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import checkpoint as ckpt
+from train import curves
 from train.network import ActorCritic, NetworkConfig, init_params
 
 RECENT = 100  # episodes in the running mean of the progress line
@@ -521,37 +522,26 @@ def _rewrite_csv(path: Path, keep_until_steps: int):
 
 def plot_curve(csv_path: Path, png_path: Path, title: str):
     """Mean episode reward x 100 and success (last 100 episodes) against env steps, and the losses."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with open(csv_path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
+    col = curves.read_columns(csv_path)
+    if col is None:
         return
-    col = lambda k: np.array([float(r[k]) for r in rows])  # noqa: E731
-    steps = col("env_steps")
-    fig, (a, b, c) = plt.subplots(1, 3, figsize=(15, 4))
-    a.plot(steps, 100 * col("mean_return"), label="mean reward x100")
-    a.plot(steps, 100 * col("success"), label="success %", alpha=0.6)
+    steps = col["env_steps"]
+    fig, (a, b, c) = curves.new_figure(3, (15, 4))
+    a.plot(steps, 100 * col["mean_return"], label="mean reward x100")
+    a.plot(steps, 100 * col["success"], label="success %", alpha=0.6)
     a.set_ylim(0, 100)
     a.set_title(f"{title}: last {RECENT} training episodes")
-    b.plot(steps, col("entropy"), label="entropy")
-    b.plot(steps, col("explained_var"), label="explained variance")
+    b.plot(steps, col["entropy"], label="entropy")
+    b.plot(steps, col["explained_var"], label="explained variance")
     b.set_title("policy entropy, value fit")
     for k in ("pg_loss", "v_loss", "approx_kl"):
-        c.plot(steps, col(k), label=k)
+        c.plot(steps, col[k], label=k)
     c.set_title("losses")
     for ax in (a, b, c):
         ax.set_xlabel("env steps")
         ax.legend()
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    tmp = png_path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, png_path)
+    curves.save_png(fig, png_path)
 
 
 def _progress_line(cfg, m, i, env_steps, sps) -> str:
