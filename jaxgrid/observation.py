@@ -38,7 +38,7 @@ def _view_offsets() -> np.ndarray:
 
 VIEW_OFFSETS = _view_offsets()
 assert (VIEW_OFFSETS[:, AGENT_VIEW_X, AGENT_VIEW_Y] == 0).all()
-WALL_CELL = jnp.array([WALL, GREY, 0], jnp.uint8)
+WALL_CELL = np.array([WALL, GREY, 0], np.uint8)  # NumPy: no JAX backend start at import (jax.distributed needs that)
 
 
 def _row_visibility_table() -> np.ndarray:

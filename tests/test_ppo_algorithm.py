@@ -76,7 +76,7 @@ def test_ppo_loss_matches_sb3():
 def test_learning_rate_decays_linearly_from_init_to_final():
     cfg = PPOConfig(total_steps=16384 * 11)
     assert cfg.num_updates == 11
-    lrs = [float(learning_rate(cfg, u)) for u in range(11)]
+    lrs = [float(learning_rate(cfg, u, cfg.num_updates)) for u in range(11)]
     np.testing.assert_allclose(lrs, np.linspace(cfg.lr_init, cfg.lr_final, 11), rtol=1e-5)
 
 

@@ -19,14 +19,14 @@ def read_columns(csv_path: Path) -> dict[str, np.ndarray] | None:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
-def new_figure(ncols: int, figsize: tuple[float, float]):
+def new_figure(ncols: int, figsize: tuple[float, float], nrows: int = 1):
     """(figure, axes) from a headless matplotlib (imported here: only plotting needs it)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    return plt.subplots(1, ncols, figsize=figsize)
+    return plt.subplots(nrows, ncols, figsize=figsize)
 
 
 def save_png(fig, png_path: Path):

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxgrid.constants import (
     BOX,
@@ -59,7 +60,7 @@ from jaxgrid.missions import TOGGLE as TOGGLE_KIND
 from jaxgrid.params import EnvParams
 from jaxgrid.state import EnvState
 
-INF = jnp.float32(1e6)
+INF = np.float32(1e6)
 BY_FRONT_CELL = -1  # objective action: decided by what the target cell holds (complex missions)
 MAX_ITERS = 4 * 121
 

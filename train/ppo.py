@@ -42,6 +42,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 if __package__ in (None, ""):  # `python train/ppo.py`: make the repository root importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -58,7 +59,7 @@ import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import checkpoint as ckpt
-from train import curves
+from train import curves, distributed
 from train.network import ActorCritic, NetworkConfig, init_params
 
 RECENT = 100  # episodes in the running mean of the progress line
@@ -85,6 +86,7 @@ class PPOConfig:
     lr_init: float = 3e-4
     lr_final: float = 3e-6
     adam_eps: float = 1e-8
+    normalize_advantage: bool = True
     pool_size: int = 4096
     pool_refresh: int = 256  # fresh layouts written into the pool after every update
     seed: int = 42
@@ -145,10 +147,47 @@ def task_mission_ids(params: jaxgrid.EnvParams) -> np.ndarray:
     return np.flatnonzero(np.isin(MISSION_KIND, kinds)).astype(np.int32)
 
 
-def learning_rate(cfg: PPOConfig, update):
-    """Linear from lr_init (first update) to lr_final (last update)."""
-    frac = jnp.minimum(update / max(cfg.num_updates - 1, 1), 1.0)
-    return cfg.lr_init + (cfg.lr_final - cfg.lr_init) * frac
+@struct.dataclass
+class Hyperparams:
+    """The PPO hyperparameters that leave the program's shapes alone, so they can differ per
+    agent of a vmapped population and change during a run (train/pbt.py). A plain run holds
+    Python floats (constants in the compiled update, as if read from the config); a
+    population holds one array per field with a leading agent axis."""
+
+    lr_init: Any
+    lr_final: Any
+    gamma: Any
+    gae_lambda: Any
+    clip_eps: Any
+    clip_vf: Any
+    ent_coef: Any
+    vf_coef: Any
+    max_grad_norm: Any
+    normalize_advantage: Any  # bool
+
+    @classmethod
+    def from_config(cls, cfg: PPOConfig) -> Hyperparams:
+        return cls(**{name: getattr(cfg, name) for name in HYPER_FIELDS})
+
+    def to_dict(self) -> dict:
+        return {name: getattr(self, name) for name in HYPER_FIELDS}
+
+
+HYPER_FIELDS = tuple(f.name for f in dataclasses.fields(Hyperparams))
+
+
+def _select(flag, if_true, if_false):
+    """`jnp.where` for a traced flag; a Python bool picks at trace time (no extra op in a plain run)."""
+    if isinstance(flag, (bool, np.bool_)):
+        return if_true if flag else if_false
+    return jnp.where(flag, if_true, if_false)
+
+
+def learning_rate(hp, update, num_updates: int):
+    """Linear from hp.lr_init (first update) to hp.lr_final (update num_updates - 1); `hp` is
+    a Hyperparams or a PPOConfig."""
+    frac = jnp.minimum(update / max(num_updates - 1, 1), 1.0)
+    return hp.lr_init + (hp.lr_final - hp.lr_init) * frac
 
 
 def gae(reward, value, terminated, truncated, boot_value, last_value, gamma: float, lam: float):
@@ -174,33 +213,39 @@ def gae(reward, value, terminated, truncated, boot_value, last_value, gamma: flo
     return advantages, advantages + value
 
 
-def ppo_loss(log_prob, entropy, value, old_log_prob, old_value, advantages, returns, cfg: PPOConfig):
-    """SB3's PPO loss on one minibatch -> (total, terms).
+def ppo_loss(log_prob, entropy, value, old_log_prob, old_value, advantages, returns, hp):
+    """SB3's PPO loss on one minibatch -> (total, terms); `hp` is a Hyperparams or a PPOConfig.
 
-    Advantages normalised over the minibatch (unbiased std, as torch's); clipped surrogate;
+    Advantages normalised over the minibatch (unbiased std, as torch's; unless
+    hp.normalize_advantage is off); clipped surrogate;
     the value prediction clipped to old_value +- clip_vf with the MSE on the clipped
     prediction only; entropy bonus. total = pg - ent_coef * entropy + vf_coef * v_loss.
     """
     ratio = jnp.exp(log_prob - old_log_prob)
-    adv = (advantages - advantages.mean()) / (advantages.std(ddof=1) + 1e-8)
-    pg_loss = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv).mean()
-    value_clipped = old_value + jnp.clip(value - old_value, -cfg.clip_vf, cfg.clip_vf)
+    normalized = (advantages - advantages.mean()) / (advantages.std(ddof=1) + 1e-8)
+    adv = _select(hp.normalize_advantage, normalized, advantages)
+    pg_loss = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - hp.clip_eps, 1 + hp.clip_eps) * adv).mean()
+    value_clipped = old_value + jnp.clip(value - old_value, -hp.clip_vf, hp.clip_vf)
     v_loss = jnp.square(returns - value_clipped).mean()
     entropy = entropy.mean()
-    total = pg_loss - cfg.ent_coef * entropy + cfg.vf_coef * v_loss
+    total = pg_loss - hp.ent_coef * entropy + hp.vf_coef * v_loss
     terms = dict(
         pg_loss=pg_loss, v_loss=v_loss, entropy=entropy,
         approx_kl=((ratio - 1) - jnp.log(ratio)).mean(),
-        clip_frac=(jnp.abs(ratio - 1) > cfg.clip_eps).mean(),
+        clip_frac=(jnp.abs(ratio - 1) > hp.clip_eps).mean(),
     )  # fmt: skip
     return total, terms
 
 
-def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+def make_optimizer(cfg: PPOConfig, hp: Hyperparams | None = None) -> optax.GradientTransformation:
+    """Global-norm clipping + Adam on the linear schedule. With a traced `hp` (one agent of a
+    population) it is built inside the update; its state has the same structure for any
+    values, so agents can swap optimiser states and a run can resume under new values."""
+    hp = Hyperparams.from_config(cfg) if hp is None else hp
     steps_per_update = cfg.num_epochs * cfg.num_minibatches
-    schedule = lambda count: learning_rate(cfg, count // steps_per_update)  # noqa: E731
+    schedule = lambda count: learning_rate(hp, count // steps_per_update, cfg.num_updates)  # noqa: E731
     return optax.chain(
-        optax.clip_by_global_norm(cfg.max_grad_norm),
+        optax.clip_by_global_norm(hp.max_grad_norm),
         optax.adam(learning_rate=schedule, eps=cfg.adam_eps),
     )
 
@@ -279,6 +324,7 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
     env_params = cfg.env_params()
     model = ActorCritic(cfg.network)
     tx = make_optimizer(cfg)
+    default_hp = Hyperparams.from_config(cfg)
     ids = task_mission_ids(env_params)
     n_envs, n_steps = cfg.num_envs, cfg.num_steps
     vstep = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
@@ -306,10 +352,13 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
         shapes = jax.eval_shape(lambda k: W.make_pool(k, env_params, cfg.pool_size), k_run)
         pool = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
         if mesh is not None:
-            pool, k_run = jax.device_put((pool, k_run), NamedSharding(mesh, P()))
+            pool, k_run = distributed.put((pool, k_run), NamedSharding(mesh, P()))
         for _ in range(-(-cfg.pool_size // cfg.pool_refresh)):
             k_run, pool = fns.refresh_jit(k_run, pool)
-        env = fns.jitted("train_reset", jax.vmap(W.train_reset, in_axes=(0, None)))(jax.random.split(k_env, n_envs), pool)
+        env_keys = jax.random.split(k_env, n_envs)
+        if mesh is not None:  # next to the pool (with several processes, a jit cannot mix local and global arrays)
+            env_keys = distributed.put(env_keys, NamedSharding(mesh, P()))
+        env = fns.jitted("train_reset", jax.vmap(W.train_reset, in_axes=(0, None)))(env_keys, pool)
         return Runner(
             params=params, opt_state=opt_state, env=env, pool=pool, key=k_run,
             ep_return=jnp.zeros(n_envs, jnp.float32), ep_length=jnp.zeros(n_envs, jnp.int32),
@@ -317,8 +366,9 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
             recent_count=jnp.int32(0), update=jnp.int32(update),
         )  # fmt: skip
 
-    def rollout(runner: Runner):
-        """n_steps of all envs -> (runner, trajectory (T, N), advantages, returns)."""
+    def rollout(runner: Runner, hp: Hyperparams | None = None):
+        """n_steps of all envs -> (runner, trajectory (T, N), advantages, returns, stats)."""
+        hp = default_hp if hp is None else hp
         params = runner.params
         table = mission_table(params)
 
@@ -351,7 +401,7 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
         last_value = model.apply({"params": params}, env.obs, table, method=ActorCritic.value)
         boot_value = model.apply({"params": params}, boot_obs, table, method=ActorCritic.value)
         advantages, returns = gae(
-            traj.reward, traj.value, traj.terminated, traj.truncated, boot_value, last_value, cfg.gamma, cfg.gae_lambda
+            traj.reward, traj.value, traj.terminated, traj.truncated, boot_value, last_value, hp.gamma, hp.gae_lambda
         )
 
         ended = (traj.terminated | traj.truncated).reshape(-1)
@@ -373,20 +423,22 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
         )
         return runner, traj, advantages, returns, stats
 
-    def loss_fn(params, mb):
+    def loss_fn(params, mb, hp):
         obs, action, old_log_prob, old_value, adv, ret = mb
         pi, value = model.apply({"params": params}, obs, mission_table(params))
-        return ppo_loss(pi.log_prob(action), pi.entropy(), value, old_log_prob, old_value, adv, ret, cfg)
+        return ppo_loss(pi.log_prob(action), pi.entropy(), value, old_log_prob, old_value, adv, ret, hp)
 
-    def learn(runner: Runner, traj: Transition, advantages, returns):
+    def learn(runner: Runner, traj: Transition, advantages, returns, hp: Hyperparams | None = None):
         """num_epochs x num_minibatches Adam steps on the flattened rollout."""
+        hp = default_hp if hp is None else hp
+        tx_hp = tx if hp is default_hp else make_optimizer(cfg, hp)
         batch = (traj.obs, traj.action, traj.log_prob, traj.value, advantages, returns)
         batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
 
         def minibatch_step(carry, mb):
             params, opt_state = carry
-            (total, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb)
-            updates, opt_state = tx.update(grads, opt_state, params)
+            (total, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, hp)
+            updates, opt_state = tx_hp.update(grads, opt_state, params)
             params = optax.apply_updates(params, updates)
             return (params, opt_state), dict(aux, total_loss=total, grad_norm=optax.global_norm(grads))
 
@@ -407,14 +459,14 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
         var_ret = returns.var()
         metrics = jax.tree.map(jnp.mean, losses)
         metrics["explained_var"] = jnp.where(var_ret > 0, 1 - (returns - traj.value).var() / var_ret, 0.0)
-        metrics["lr"] = learning_rate(cfg, runner.update)
+        metrics["lr"] = learning_rate(hp, runner.update, cfg.num_updates)
         runner = runner.replace(params=params, opt_state=opt_state, key=key, update=runner.update + 1)
         return runner, metrics
 
-    def update(runner: Runner):
+    def update(runner: Runner, hp: Hyperparams | None = None):
         """rollout, GAE, epochs x minibatches; the pool refresh is `refresh`, called between updates."""
-        runner, traj, advantages, returns, stats = rollout(runner)
-        runner, metrics = learn(runner, traj, advantages, returns)
+        runner, traj, advantages, returns, stats = rollout(runner, hp)
+        runner, metrics = learn(runner, traj, advantages, returns, hp)
         return runner, dict(metrics, **stats)
 
     fns = PPOFunctions(cfg, mesh, init_runner, rollout, learn, update, refresh)
@@ -425,7 +477,8 @@ class PPOFunctions:
     """The pure pieces of one run's algorithm, and their jitted forms (compiled once per process
     for a given config and mesh: `make_update` is cached, so repeated `train` calls reuse them).
 
-    update(runner) -> (runner, metrics): one rollout + learning phase, pure.
+    update(runner, hp=None) -> (runner, metrics): one rollout + learning phase, pure; `hp`
+        (Hyperparams, default the config's) may be traced, e.g. vmapped over a population.
     refresh(key, pool) -> (key, pool): fresh layouts into the pool, pure.
     run_updates(runner, n) -> (runner, metrics stacked (n,)): `n` updates as one jitted scan.
     refresh_runner(runner) -> runner: the jitted refresh (the host loop calls it after each update;
@@ -589,8 +642,12 @@ def train(
     """Run (or continue) a training run writing into `out`; returns the last metrics.
 
     `time_limit_s` / `stop_after_updates` end this call early (with a checkpoint) so that a
-    later `resume=True` call continues the run: time-boxed sessions, and the resume test."""
+    later `resume=True` call continues the run: time-boxed sessions, and the resume test. With several processes (train/distributed.py)
+    every process runs this loop; only process 0 logs and writes the CSV and plot."""
     out = Path(out)
+    lead = distributed.is_main()  # process 0 writes the files
+    if not lead:
+        log = lambda *_: None  # noqa: E731
     mesh = make_mesh(num_devices)
     n_dev = mesh.devices.size
     if cfg.num_envs % n_dev or cfg.minibatch_size % n_dev:
@@ -611,7 +668,8 @@ def train(
         # the envs restart on fresh layouts (episodes in flight are not saved: small checkpoints)
         runner = init_runner(jax.random.fold_in(key, start_update), restored.params, restored.opt_state, start_update)
         runner = runner.replace(key=key)
-        _rewrite_csv(out / "curve.csv", int(restored.meta["env_steps"]))
+        if lead:
+            _rewrite_csv(out / "curve.csv", int(restored.meta["env_steps"]))
         log(f"[{cfg.task}] resumed from {restored.path} at update {start_update} ({restored.meta['env_steps']:,} env steps)")
     else:
         if ckpt.latest_step_dir(out) is not None:
@@ -624,12 +682,15 @@ def train(
             params = source.params
             log(f"[{cfg.task}] initialised from {source.path} ({source.meta['env_steps']:,} env steps of {source.config['ppo']['task']})")
         runner = init_runner(key, params)
+        if lead:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "curve.csv").unlink(missing_ok=True)
+    if lead:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "curve.csv").unlink(missing_ok=True)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(dict(ppo=cfg.to_dict(), init_from=init_from, devices=n_dev), indent=2))
+        config = dict(ppo=cfg.to_dict(), init_from=init_from, devices=n_dev, processes=jax.process_count())
+        (out / "config.json").write_text(json.dumps(config, indent=2))
 
-    runner = jax.device_put(runner, fns.shardings(runner))
+    runner = distributed.put(runner, fns.shardings(runner))
 
     def call(n):
         runner_, metrics_ = fns.run_updates(runner, n)
@@ -639,9 +700,9 @@ def train(
 
     csv_path = out / "curve.csv"
     new_file = not csv_path.exists()
-    csv_file = open(csv_path, "a", newline="")
+    csv_file = open(csv_path if lead else os.devnull, "a", newline="")
     writer = csv.DictWriter(csv_file, CSV_FIELDS)
-    if new_file:
+    if new_file and lead:
         writer.writeheader()
     log(
         f"[{cfg.task}] {cfg.num_updates} updates x {cfg.batch_size:,} samples ({cfg.num_envs} envs x {cfg.num_steps} steps), "
@@ -667,7 +728,7 @@ def train(
             n = min(updates_per_call, stop_at - done_updates)
             t0 = time.perf_counter()
             runner, metrics = call(n)
-            metrics = jax.device_get(metrics)
+            metrics = distributed.fetch(metrics)
             dt = time.perf_counter() - t0
             _check_finite(metrics, done_updates, cfg)
             if done_updates > start_update:  # the first call includes compilation
@@ -688,7 +749,8 @@ def train(
                 last_log = now
             if now - last_ckpt >= 60 * ckpt_minutes and done_updates < stop_at:
                 _save(out, cfg, runner, wall0 + now - t_start)
-                plot_curve(csv_path, out / "curve.png", cfg.task)
+                if lead:
+                    plot_curve(csv_path, out / "curve.png", cfg.task)
                 last_ckpt = time.perf_counter()
             last_metrics = {k: float(v[-1]) for k, v in metrics.items()}
     finally:
@@ -698,7 +760,8 @@ def train(
     wall = wall0 + time.perf_counter() - t_start
     if done_updates > start_update or not resume:
         _save(out, cfg, runner, wall)
-    plot_curve(csv_path, out / "curve.png", cfg.task)
+    if lead:
+        plot_curve(csv_path, out / "curve.png", cfg.task)
     last_metrics.update(env_steps=done_updates * cfg.batch_size, wall_s=wall, steps_per_s=timed_steps / timed_s if timed_s else float("nan"))
     status = "done" if done_updates >= cfg.num_updates else f"stopped at update {done_updates}/{cfg.num_updates} (--resume continues)"
     log(f"[{cfg.task}] {status}: {done_updates * cfg.batch_size:,} env steps, {wall:.0f} s in all; checkpoint {out / ckpt.CKPT_DIR}")
@@ -726,6 +789,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--epochs", type=int, default=d.num_epochs)
     p.add_argument("--minibatches", type=int, default=d.num_minibatches)
     p.add_argument("--ent-coef", type=float, default=d.ent_coef)
+    p.add_argument("--hparams", default=None, metavar="JSON",
+                   help="a JSON object of hyperparameters overriding the defaults, e.g. the best_hparams.json "
+                        f"train/pbt.py writes; keys: {', '.join(HYPER_FIELDS)}")
     p.add_argument("--rooms", default=None, help="room counts to draw from, e.g. 1 or 2,3,4 (default: the task's)")
     p.add_argument("--pool-size", type=int, default=d.pool_size)
     p.add_argument("--devices", type=int, default=None, help="data-parallel over the first N devices (default all)")
@@ -734,23 +800,40 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--log-seconds", type=float, default=10.0)
     p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                    help="checkpoint and stop after this long (continue later with --resume)")
+    distributed.add_cli_args(p)
     return p.parse_args(argv)
+
+
+def read_hparams(path: str | os.PathLike) -> dict:
+    """Hyperparams fields from a JSON file, with a clear error for a bad file or an unknown key."""
+    try:
+        values = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"--hparams {path}: cannot read a JSON object ({e})") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"--hparams {path}: expected a JSON object of hyperparameters")
+    unknown = sorted(set(values) - set(HYPER_FIELDS))
+    if unknown:
+        raise ValueError(f"--hparams {path}: unknown hyperparameters {unknown}; known: {', '.join(HYPER_FIELDS)}")
+    return {k: bool(v) if k == "normalize_advantage" else float(v) for k, v in values.items()}
 
 
 def config_from_args(args) -> PPOConfig:
     rooms = None if args.rooms is None else tuple(int(r) for r in args.rooms.split(","))
-    return PPOConfig(
+    overrides = {} if args.hparams is None else read_hparams(args.hparams)
+    return PPOConfig(**{**dict(
         task=args.task, total_steps=args.steps or PPOConfig.total_steps, num_envs=args.num_envs,
         num_steps=args.num_steps, num_epochs=args.epochs, num_minibatches=args.minibatches,
         lr_init=args.lr_init, lr_final=args.lr_final, ent_coef=args.ent_coef, seed=args.seed,
         room_counts=rooms, pool_size=args.pool_size, pool_refresh=min(PPOConfig.pool_refresh, args.pool_size),
-    )  # fmt: skip
+    ), **overrides})  # fmt: skip
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     out = Path(args.out or f"runs/{args.task}-s{args.seed}")
     try:
+        distributed.initialize_from_args(args)
         if args.resume:
             step_dir = ckpt.latest_step_dir(out)
             if step_dir is None:
