@@ -77,6 +77,13 @@ class BenchConfig:
     # More devices than this process has: the ppo suite runs in a child process with that XLA flag,
     # so the env rows keep one device.
     ppo_devices: int | None = None
+    # population-based training (the pbt suite): P agents of pbt_envs envs x ppo_steps each, one vmapped update;
+    # a population that divides over the devices is sharded over them, and pbt_single_device adds that P on one
+    # device (the scaling ratio)
+    pbt_populations: tuple[int, ...] = (1, 4, 16)
+    pbt_envs: int = 256
+    pbt_updates: int = 3
+    pbt_single_device: int | None = 4
     # stable-baselines3: 16 envs x sb3_n_steps per update (the original: 1024), sb3_updates per timed repeat
     sb3_envs: int = 16
     sb3_n_steps: int = 1024
@@ -99,10 +106,11 @@ QUICK = BenchConfig(batch_sizes=(1, 64, 4096), steps_per_repeat=100_000, min_sca
                     pool_size=512, python_steps=2000, python_repeats=3, secondary_batch_sizes=(4096,),
                     navix_envs=("Navix-DoorKey-8x8-v0",),  # each navix compile costs 10-20 s here
                     ppo_envs=(1024,), ppo_updates=2, ppo_pool_size=1024,  # PPO compiles for ~1 minute
+                    pbt_envs=64, pbt_updates=2,
                     sb3_n_steps=128)  # the same 256-sample minibatches, shorter rollouts
 SMOKE = BenchConfig(batch_sizes=(8,), steps_per_repeat=80, min_scan=10, max_scan=10, repeats=1, pool_size=16,
                     python_steps=20, python_repeats=1, ppo_envs=(8,), ppo_steps=4, ppo_updates=1, ppo_pool_size=16,
-                    ppo_devices=1,
+                    ppo_devices=1, pbt_populations=(1, 2), pbt_envs=8, pbt_updates=1, pbt_single_device=None,
                     sb3_envs=2, sb3_n_steps=16, sb3_updates=1, sb3_repeats=1, sb3_variants=("distinct",))
 
 SKIPPED = "skipped (not installed)"
@@ -404,7 +412,7 @@ def minigrid_suite(cfg: BenchConfig) -> list[dict]:
 
 # --- PPO training: ours vs stable-baselines3 ---------------------------------------------
 
-PPO_SUITES = ("ppo", "sb3")  # training rows: their own table and ratio, not the env ratios
+PPO_SUITES = ("ppo", "pbt", "sb3")  # training rows: their own table and ratio, not the env ratios
 PPO_VIEW = "see-through, 4 frames"
 
 
@@ -486,6 +494,72 @@ def ppo_suite(cfg: BenchConfig) -> list[dict]:
     return rows
 
 
+def measure_population(population: int, num_envs: int, num_steps: int = 16, updates: int = 3, *, task: str = "all",
+                       pool_size: int = 256, num_devices: int = 1, seed: int = 0, network=None, room_counts=None,
+                       num_epochs: int = 4, num_minibatches: int = 4) -> dict:
+    """Env-steps/s summed over a population of `population` PPO agents (train/pbt.py's jitted
+    step: every agent's update, vmapped, then every agent's pool refresh), median over
+    `updates` timed steps after an untimed compile-and-warm-up one; agents sharded over
+    `num_devices`. Per agent: num_envs x num_steps samples, 4 epochs x 4 minibatches.
+    `network` and `room_counts` are for the smoke test."""
+    from train import distributed, pbt
+    from train.ppo import PPOConfig, make_mesh
+
+    extra = {} if network is None else {"network": network}
+    agent = PPOConfig(task=task, num_envs=num_envs, num_steps=num_steps, num_epochs=num_epochs,
+                      num_minibatches=num_minibatches, pool_size=pool_size, pool_refresh=min(256, pool_size), seed=seed,
+                      room_counts=room_counts, **extra)
+    pop = pbt.Population(pbt.PBTConfig(agent, population=population), make_mesh(num_devices))
+    t0 = time.perf_counter()
+    runners = pop.init_runners(jax.random.key(seed))
+    hps = distributed.put(pbt.initial_hparams(jax.random.key(seed + 1), population, agent), pop.agent_axis)
+    runners, _ = jax.block_until_ready(pop.step(runners, hps))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(updates):
+        t = time.perf_counter()
+        runners, _ = jax.block_until_ready(pop.step(runners, hps))
+        times.append(time.perf_counter() - t)
+    med = statistics.median(times)
+    samples = population * agent.batch_size
+    return dict(steps_per_s=samples / med, compile_s=compile_s, median_repeat_s=med, repeats=updates, scan_steps=num_steps,
+                samples_per_update=samples, population=population, devices=num_devices, task=task)
+
+
+def _pbt_name(cfg: BenchConfig, population: int, devices: int) -> str:
+    return f"ours: jax PBT, {population} agent{'s' if population > 1 else ''}, {devices} device{'s' if devices > 1 else ''}"
+
+
+@register("pbt")
+def pbt_suite(cfg: BenchConfig) -> list[dict]:
+    """Population throughput (env-steps/s summed over the agents) at each of cfg.pbt_populations."""
+    try:
+        import train.pbt  # noqa: F401
+    except ImportError:  # the `train` extra
+        return [record("pbt", _pbt_name(cfg, p, 1), PPO_VIEW, cfg.pbt_envs, status=SKIPPED) for p in cfg.pbt_populations]
+    want = cfg.ppo_devices
+    if want is None:
+        want = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
+    if want > len(jax.devices()):
+        if jax.default_backend() == "cpu" and not os.environ.get(PPO_CHILD_ENV):
+            return _ppo_suite_in_child(cfg, want, suite="pbt")
+        want = len(jax.devices())
+    runs = [(p, want if p % want == 0 else 1) for p in cfg.pbt_populations]
+    if cfg.pbt_single_device and want > 1 and (cfg.pbt_single_device, want) in runs:
+        runs.insert(runs.index((cfg.pbt_single_device, want)), (cfg.pbt_single_device, 1))
+    rows = []
+    for population, n_dev in runs:
+        name = _pbt_name(cfg, population, n_dev)
+        try:
+            result = measure_population(population, cfg.pbt_envs, cfg.ppo_steps, cfg.pbt_updates, task=cfg.ppo_task,
+                                        pool_size=min(cfg.ppo_pool_size, 1024), num_devices=n_dev, seed=cfg.seed)
+            rows.append(record("pbt", name, PPO_VIEW, cfg.pbt_envs, **result))
+        except Exception as err:
+            rows.append(record("pbt", name, PPO_VIEW, cfg.pbt_envs, status=f"error: {type(err).__name__}: {err}"))
+        _progress(rows[-1])
+    return rows
+
+
 PPO_CHILD_ENV = "JAXGRID_THROUGHPUT_PPO_CHILD"
 
 
@@ -493,20 +567,22 @@ def _ppo_name(cfg: BenchConfig, devices: int = 1) -> str:
     return f"ours: jax PPO, task {cfg.ppo_task}, {devices} device{'s' if devices > 1 else ''}"
 
 
-def _ppo_suite_in_child(cfg: BenchConfig, devices: int) -> list[dict]:
-    """The ppo suite in a child process whose jax has `devices` host devices (XLA reads the flag at start)."""
+def _ppo_suite_in_child(cfg: BenchConfig, devices: int, suite: str = "ppo") -> list[dict]:
+    """A training suite in a child process whose jax has `devices` host devices (XLA reads the flag at start)."""
     env = dict(os.environ)
     env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
     env[PPO_CHILD_ENV] = "1"  # no grandchild, whatever devices the child gets
     config = json.dumps(dict(dataclasses.asdict(cfg), ppo_devices=devices))
     with tempfile.TemporaryDirectory() as tmp:
         out = os.path.join(tmp, "ppo.json")
-        cmd = [sys.executable, os.path.abspath(__file__), "--ppo-child", out, config, str(os.getpid())]
+        cmd = [sys.executable, os.path.abspath(__file__), "--ppo-child", out, config, str(os.getpid()), suite]
         proc = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL)  # its progress lines (stderr) pass through
         if proc.returncode == 0 and os.path.exists(out):
             with open(out) as f:
                 return json.load(f)
     status = f"error: the {devices}-device child process exited with {proc.returncode}"
+    if suite == "pbt":
+        return [record("pbt", _pbt_name(cfg, p, devices), PPO_VIEW, cfg.pbt_envs, status=status) for p in cfg.pbt_populations]
     return [record("ppo", _ppo_name(cfg, devices), PPO_VIEW, n, status=status) for n in cfg.ppo_envs]
 
 
@@ -834,7 +910,7 @@ def main(argv=None) -> list[dict]:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--ppo-child"]:  # internal: the ppo suite on more host devices (`_ppo_suite_in_child`)
         threading.Thread(target=_exit_when_orphaned, args=(int(argv[3]),), daemon=True).start()
-        rows = ppo_suite(_config_from_json(argv[2]))
+        rows = SUITES[argv[4] if len(argv) > 4 else "ppo"](_config_from_json(argv[2]))
         with open(argv[1], "w") as f:
             json.dump(rows, f)
         return rows

@@ -104,6 +104,7 @@ def test_perturb_stays_in_bounds_and_leaves_unmasked_agents_alone(seed, resample
 
 
 def test_pb2_proposal_stays_in_bounds_and_follows_the_gains():
+    pytest.importorskip("sklearn")  # the `pbt` extra
     rng = np.random.default_rng(0)
     history = []
     for t in range(1, 5):  # the gain peaks at lr_init = 1e-3 (unit position 0.75), flat in the rest
@@ -120,8 +121,7 @@ def test_pb2_proposal_stays_in_bounds_and_follows_the_gains():
 
 
 def test_bad_population_settings_give_clear_errors():
-    with pytest.raises(ValueError, match="at least 2 agents"):
-        pbt.PBTConfig(PPOConfig(), population=1)
+    assert pbt.main(["--task", "goto_goal", "--population", "1", "--out", "/nonexistent/pbt"]) == 2
     with pytest.raises(ValueError, match="unknown proposal"):
         pbt.PBTConfig(PPOConfig(), proposal="grid")
     assert pbt.main(["--task", "goto_goal", "--out", "/nonexistent/pbt", "--resume"]) == 2

@@ -85,6 +85,18 @@ def test_ppo_training_rows(throughput):
     assert "ours" in throughput.format_training_table(rows)
 
 
+def test_population_training_rows(throughput):
+    pytest.importorskip("optax")  # the `train` extra
+    from train.network import NetworkConfig
+
+    result = throughput.measure_population(2, 8, 4, 1, task="goto_goal", room_counts=(1,), num_epochs=1,
+                                           num_minibatches=1, pool_size=16, network=NetworkConfig(**TINY_NET))
+    assert result["samples_per_update"] == 2 * 32 and result["population"] == 2
+    assert result["steps_per_s"] == pytest.approx(64 / result["median_repeat_s"])
+    row = throughput.add_ratios([throughput.record("pbt", "ours: jax PBT, 2 agents", throughput.PPO_VIEW, 8, **result)])
+    assert "2 agents" in throughput.format_training_table(row)
+
+
 def test_sb3_skipped_without_torch(throughput, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "stable_baselines3", None)
     rows = throughput.sb3_suite(throughput.SMOKE)

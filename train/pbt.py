@@ -239,8 +239,8 @@ class PBTConfig:
     proposal: str = "pbt"  # or "pb2"
 
     def __post_init__(self):
-        if self.population < 2:
-            raise ValueError(f"a population needs at least 2 agents, got {self.population}")
+        if self.population < 1:
+            raise ValueError(f"a population needs at least 1 agent, got {self.population}")
         if self.proposal not in ("pbt", "pb2"):
             raise ValueError(f"unknown proposal {self.proposal!r}; choose pbt or pb2")
         if self.interval <= 0:
@@ -561,6 +561,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def config_from_args(args) -> PBTConfig:
+    if args.population < 2:  # one agent is a plain run (the throughput benchmark times it as a baseline)
+        raise ValueError(f"--population: PBT needs at least 2 agents, got {args.population}")
     rooms = None if args.rooms is None else tuple(int(r) for r in args.rooms.split(","))
     total = args.steps or args.population * 2_000_000
     agent = PPOConfig(
