@@ -23,7 +23,14 @@ instead of 256 Adam steps per update, which `--minibatches` / `--lr-init` can tr
 
 Data parallel: `train` shards envs and minibatches over all devices (a 1-D mesh; params
 replicated). On a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=2 gives one device
-per core, which also lets XLA's single-threaded fusions run on both cores.
+per core, which also lets XLA's single-threaded fusions run on both cores. Several hosts:
+`--coordinator HOST:PORT --num-processes N --process-id I` on every process
+(train/distributed.py); the mesh then spans every process's devices.
+
+Hyperparameters that leave the shapes alone (`Hyperparams`: learning rates, gamma, lambda,
+clip ranges, loss weights, gradient clip, advantage normalisation) reach the update as an
+argument, so train/pbt.py can vmap one update over agents with different values;
+`--hparams FILE.json` sets them from a file (e.g. a PBT result).
 
 The host loop (`train`) only logs, writes the CSV and plot, checks for non-finite losses
 and checkpoints; `make_update` returns the pure functions it drives.
