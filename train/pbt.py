@@ -447,7 +447,7 @@ def train_population(
             if update > start_update:  # the first call compiles
                 timed_steps, timed_s = timed_steps + batch * n_agents, timed_s + dt
             update += 1
-            scores = _scores(recent)
+            scores = np.where(recent[1] > 0, _scores(recent), start_scores)  # no episode since a copy: the donor's score
             loss = distributed.fetch(metrics["total_loss"])
             if not np.all(np.isfinite(loss)):
                 bad = np.flatnonzero(~np.isfinite(loss)).tolist()
