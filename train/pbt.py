@@ -460,7 +460,8 @@ def train_population(
                                 wall_s=round(wall0 + now - t_start, 2), steps_per_s=round(sps),
                                 **{f"return_{a}": float(scores[a]) for a in range(n_agents)}))
                 f.flush()
-            if update % cfg.interval == 0 and update < num_updates:
+            # no round in the last interval: the hyperparameters reported for the best agent are the ones it trained with
+            if update % cfg.interval == 0 and update + cfg.interval <= num_updates:
                 hp_before = distributed.fetch(hps.to_dict())
                 history.extend(dict(t=update * batch, hp=_hp_rows(hp_before, a), gain=float(scores[a] - start_scores[a]))
                                for a in range(n_agents))
