@@ -11,7 +11,7 @@ processes after `jax.distributed`, see train/distributed.py). `--steps` counts e
 summed over the population, so a population and a single run compare at equal compute.
 
 Every `--interval` updates each agent is scored by its mean return over its last 100
-training episodes, and
+training episodes (an agent copied less than 100 episodes ago keeps its donor's score), and
 - exploit (truncation selection): each agent of the bottom quarter takes the parameters,
   optimiser state and hyperparameters of a random agent of the top quarter;
 - explore, `--proposal pbt` (Jaderberg et al. 2017): each copied hyperparameter is
@@ -447,7 +447,9 @@ def train_population(
             if update > start_update:  # the first call compiles
                 timed_steps, timed_s = timed_steps + batch * n_agents, timed_s + dt
             update += 1
-            scores = np.where(recent[1] > 0, _scores(recent), start_scores)  # no episode since a copy: the donor's score
+            # a score needs RECENT episodes since the agent's last copy: the first few to finish are the short,
+            # successful ones (a copied agent looked near-perfect for a few updates); until then it keeps its donor's
+            scores = np.where(recent[1] >= ppo.RECENT, _scores(recent), start_scores)
             loss = distributed.fetch(metrics["total_loss"])
             if not np.all(np.isfinite(loss)):
                 bad = np.flatnonzero(~np.isfinite(loss)).tolist()
