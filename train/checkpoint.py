@@ -108,6 +108,14 @@ def latest_step_dir(run_dir: str | os.PathLike) -> Path | None:
     return steps[-1] if steps else None
 
 
+def resume_step_dir(run_dir: str | os.PathLike) -> Path:
+    """The newest step directory of a run for `--resume`, or a CheckpointError naming the folder."""
+    step_dir = latest_step_dir(run_dir)
+    if step_dir is None:
+        raise CheckpointError(f"--resume: no checkpoint under {Path(run_dir) / CKPT_DIR}")
+    return step_dir
+
+
 def _restore_target(tree):
     """ShapeDtypeStructs to restore into. A leaf without a `jax.sharding.Sharding` goes to this
     process's first device, so loading never depends on the device topology the checkpoint

@@ -19,6 +19,19 @@ def read_columns(csv_path: Path) -> dict[str, np.ndarray] | None:
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
 
 
+def truncate_rows(csv_path: Path, column: str, last: float):
+    """Drop the rows whose `column` exceeds `last` (on resume: what a killed run logged after its checkpoint)."""
+    if not csv_path.exists():
+        return
+    with open(csv_path, newline="") as f:
+        reader = csv.DictReader(f)
+        fields, rows = reader.fieldnames, [r for r in reader if float(r[column]) <= last]
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        w.writerows(rows)
+
+
 def new_figure(ncols: int, figsize: tuple[float, float], nrows: int = 1):
     """(figure, axes) from a headless matplotlib (imported here: only plotting needs it)."""
     import matplotlib

@@ -45,6 +45,7 @@ import functools
 import json
 import math
 import os
+import shutil
 import sys
 import time
 import warnings
@@ -369,9 +370,7 @@ def train_population(
     start_update, wall0 = 0, 0.0
 
     if resume:
-        step_dir = ckpt.latest_step_dir(out)
-        if step_dir is None:
-            raise ckpt.CheckpointError(f"--resume: no checkpoint under {out / ckpt.CKPT_DIR}")
+        step_dir = ckpt.resume_step_dir(out)
         params_like, opt_like = pop.abstract_state()
         restored = ckpt.load(step_dir, params_like=params_like, opt_state_like=opt_like)
         meta = restored.meta
@@ -381,8 +380,9 @@ def train_population(
         start_scores, scores, history = np.asarray(meta["start_scores"]), np.asarray(meta["scores"]), meta["history"]
         rng = np.random.default_rng([cfg.ppo.seed, start_update])
         runners = pop.init_runners(jax.random.fold_in(key, start_update), restored.params, restored.opt_state, start_update)
-        for name in ("curve.csv", "population.csv"):
-            _truncate_csv(out / name, start_update)
+        if lead:
+            for name in ("curve.csv", "population.csv"):
+                curves.truncate_rows(out / name, "update", start_update)
         say(f"[pbt {cfg.ppo.task}] resumed from {restored.path} at update {start_update}")
     else:
         if ckpt.latest_step_dir(out) is not None:
@@ -442,7 +442,7 @@ def train_population(
                 break
             t0 = time.perf_counter()
             runners, metrics = pop.step(runners, hps)
-            recent = distributed.fetch((runners.recent_return, runners.recent_count))
+            *recent, loss = distributed.fetch((runners.recent_return, runners.recent_count, metrics["total_loss"]))
             dt = time.perf_counter() - t0
             if update > start_update:  # the first call compiles
                 timed_steps, timed_s = timed_steps + batch * n_agents, timed_s + dt
@@ -450,7 +450,6 @@ def train_population(
             # a score needs RECENT episodes since the agent's last copy: the first few to finish are the short,
             # successful ones (a copied agent looked near-perfect for a few updates); until then it keeps its donor's
             scores = np.where(recent[1] >= ppo.RECENT, _scores(recent), start_scores)
-            loss = distributed.fetch(metrics["total_loss"])
             if not np.all(np.isfinite(loss)):
                 bad = np.flatnonzero(~np.isfinite(loss)).tolist()
                 raise ppo.TrainingDiverged(f"non-finite loss in update {update} for agents {bad}; stopped, the last checkpoint is kept")
@@ -506,8 +505,6 @@ def train_population(
         plot_population(out, n_agents)
         (out / "best_hparams.json").write_text(json.dumps(best_hp, indent=2))
         if ckpt.latest_step_dir(best_dir) is not None:
-            import shutil
-
             shutil.rmtree(best_dir)
     # every process takes part in the save (orbax); the parameters are host copies, identical everywhere
     ckpt.save(best_dir / ckpt.CKPT_DIR, update * batch, best_params,
@@ -519,19 +516,6 @@ def train_population(
         f"best agent {best} return100 {scores[best]:.3f}; {best_dir}, {out / 'best_hparams.json'}")
     return dict(best_agent=best, best_score=float(scores[best]), hparams=best_hp, update=update, wall_s=wall,
                 steps_per_s=timed_steps / timed_s if timed_s else float("nan"))
-
-
-def _truncate_csv(path: Path, last_update: int):
-    """On resume, drop rows logged after the checkpoint."""
-    if not path.exists() or not distributed.is_main():
-        return
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        fields, rows = reader.fieldnames, [r for r in reader if int(r["update"]) <= last_update]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fields)
-        w.writeheader()
-        w.writerows(rows)
 
 
 # --- CLI ----------------------------------------------------------------------------------
@@ -583,9 +567,7 @@ def main(argv=None) -> int:
     try:
         distributed.initialize_from_args(args)
         if args.resume:
-            step_dir = ckpt.latest_step_dir(out)
-            if step_dir is None:
-                raise ckpt.CheckpointError(f"--resume: no checkpoint under {out / ckpt.CKPT_DIR}")
+            step_dir = ckpt.resume_step_dir(out)
             saved = ckpt.load(step_dir).config["pbt"]
             cfg = PBTConfig(**dict(saved, ppo=PPOConfig.from_dict(saved["ppo"])))
             if cfg.ppo.task != args.task:

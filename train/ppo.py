@@ -568,18 +568,6 @@ def _check_finite(metrics: dict, first_update: int, cfg: PPOConfig):
         )
 
 
-def _rewrite_csv(path: Path, keep_until_steps: int):
-    """On resume, drop rows the killed run logged after its last checkpoint."""
-    if not path.exists():
-        return
-    with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["env_steps"]) <= keep_until_steps]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, CSV_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-
-
 def plot_curve(csv_path: Path, png_path: Path, title: str):
     """Mean episode reward x 100 and success (last 100 episodes) against env steps, and the losses."""
     col = curves.read_columns(csv_path)
@@ -665,9 +653,7 @@ def train(
     key = jax.random.key(cfg.seed)
 
     if resume:
-        step_dir = ckpt.latest_step_dir(out)
-        if step_dir is None:
-            raise ckpt.CheckpointError(f"--resume: no checkpoint under {out / ckpt.CKPT_DIR}")
+        step_dir = ckpt.resume_step_dir(out)
         params_like, opt_like = fns.abstract_state()
         restored = ckpt.load(step_dir, params_like=params_like, opt_state_like=opt_like)
         start_update, wall0 = int(restored.meta["update"]), float(restored.meta.get("wall_s", 0.0))
@@ -676,7 +662,7 @@ def train(
         runner = init_runner(jax.random.fold_in(key, start_update), restored.params, restored.opt_state, start_update)
         runner = runner.replace(key=key)
         if lead:
-            _rewrite_csv(out / "curve.csv", int(restored.meta["env_steps"]))
+            curves.truncate_rows(out / "curve.csv", "env_steps", int(restored.meta["env_steps"]))
         log(f"[{cfg.task}] resumed from {restored.path} at update {start_update} ({restored.meta['env_steps']:,} env steps)")
     else:
         if ckpt.latest_step_dir(out) is not None:
@@ -842,9 +828,7 @@ def main(argv=None) -> int:
     try:
         distributed.initialize_from_args(args)
         if args.resume:
-            step_dir = ckpt.latest_step_dir(out)
-            if step_dir is None:
-                raise ckpt.CheckpointError(f"--resume: no checkpoint under {out / ckpt.CKPT_DIR}")
+            step_dir = ckpt.resume_step_dir(out)
             saved = ckpt.load(step_dir)
             cfg = PPOConfig.from_dict(saved.config["ppo"])
             if cfg.task != args.task:
