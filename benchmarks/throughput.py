@@ -70,7 +70,9 @@ class BenchConfig:
     ppo_envs: tuple[int, ...] = (1024, 4096)
     ppo_steps: int = 16
     ppo_updates: int = 3
-    ppo_task: str = "all"
+    ppo_task: str = "all"  # the main rows (every ppo_envs) and the SB3 ratio's numerator
+    # one more row each at ppo_envs[0]: a one-mission task, where the mission GRU table is a single row
+    ppo_extra_tasks: tuple[str, ...] = ("goto_goal",)
     ppo_pool_size: int = 4096
     # host devices for ours (a mesh, as `train` shards): None = one per CPU core, the way train/ppo.py is
     # run on a CPU (XLA_FLAGS=--xla_force_host_platform_device_count=2 on 2 cores; ~3x one device here).
@@ -473,7 +475,7 @@ def ppo_suite(cfg: BenchConfig) -> list[dict]:
     try:
         import train.ppo  # noqa: F401
     except ImportError:  # the `train` extra
-        return [record("ppo", _ppo_name(cfg), PPO_VIEW, n, status=SKIPPED) for n in cfg.ppo_envs]
+        return [record("ppo", _ppo_name(task), PPO_VIEW, n, status=SKIPPED) for task, n in _ppo_runs(cfg)]
     want = cfg.ppo_devices
     if want is None:
         want = (os.cpu_count() or 1) if jax.default_backend() == "cpu" else 1
@@ -482,14 +484,15 @@ def ppo_suite(cfg: BenchConfig) -> list[dict]:
             return _ppo_suite_in_child(cfg, want)
         want = len(jax.devices())
     rows = []
-    for n in cfg.ppo_envs:
+    for task, n in _ppo_runs(cfg):
         n_dev = want if n % want == 0 and (n * cfg.ppo_steps // 4) % want == 0 else 1
         try:
-            result = measure_ppo(n, cfg.ppo_steps, cfg.ppo_updates, task=cfg.ppo_task, pool_size=cfg.ppo_pool_size,
+            result = measure_ppo(n, cfg.ppo_steps, cfg.ppo_updates, task=task, pool_size=cfg.ppo_pool_size,
                                  num_devices=n_dev, seed=cfg.seed)
-            rows.append(record("ppo", _ppo_name(cfg, n_dev), PPO_VIEW, n, **result))
+            rows.append(record("ppo", _ppo_name(task, n_dev), PPO_VIEW, n, task=task, **result))
         except Exception as err:
-            rows.append(record("ppo", _ppo_name(cfg, n_dev), PPO_VIEW, n, status=f"error: {type(err).__name__}: {err}"))
+            rows.append(record("ppo", _ppo_name(task, n_dev), PPO_VIEW, n, task=task,
+                               status=f"error: {type(err).__name__}: {err}"))
         _progress(rows[-1])
     return rows
 
@@ -563,8 +566,13 @@ def pbt_suite(cfg: BenchConfig) -> list[dict]:
 PPO_CHILD_ENV = "JAXGRID_THROUGHPUT_PPO_CHILD"
 
 
-def _ppo_name(cfg: BenchConfig, devices: int = 1) -> str:
-    return f"ours: jax PPO, task {cfg.ppo_task}, {devices} device{'s' if devices > 1 else ''}"
+def _ppo_runs(cfg: BenchConfig) -> list[tuple[str, int]]:
+    """(task, env count) of every PPO row: the main task at each count, the extra tasks at the first."""
+    return [(cfg.ppo_task, n) for n in cfg.ppo_envs] + [(t, cfg.ppo_envs[0]) for t in cfg.ppo_extra_tasks]
+
+
+def _ppo_name(task: str, devices: int = 1) -> str:
+    return f"ours: jax PPO, task {task}, {devices} device{'s' if devices > 1 else ''}"
 
 
 def _ppo_suite_in_child(cfg: BenchConfig, devices: int, suite: str = "ppo") -> list[dict]:
@@ -583,7 +591,7 @@ def _ppo_suite_in_child(cfg: BenchConfig, devices: int, suite: str = "ppo") -> l
     status = f"error: the {devices}-device child process exited with {proc.returncode}"
     if suite == "pbt":
         return [record("pbt", _pbt_name(cfg, p, devices), PPO_VIEW, cfg.pbt_envs, status=status) for p in cfg.pbt_populations]
-    return [record("ppo", _ppo_name(cfg, devices), PPO_VIEW, n, status=status) for n in cfg.ppo_envs]
+    return [record("ppo", _ppo_name(task, devices), PPO_VIEW, n, status=status) for task, n in _ppo_runs(cfg)]
 
 
 def _exit_when_orphaned(parent: int) -> None:

@@ -1,5 +1,6 @@
 """Smoke test of benchmarks/throughput.py: the jaxgrid measurement on a tiny config, and --json output."""
 
+import dataclasses
 import importlib.util
 import json
 import pathlib
@@ -103,3 +104,11 @@ def test_sb3_skipped_without_torch(throughput, monkeypatch, capsys):
     assert rows and all(r["status"] == throughput.SKIPPED and r["steps_per_s"] is None for r in rows)
     assert "skipped" in capsys.readouterr().err
     assert throughput.SKIPPED in throughput.format_training_table(throughput.add_ratios(rows))
+
+
+def test_ppo_rows_are_the_main_task_at_every_env_count_and_the_extra_tasks_at_the_first(throughput):
+    cfg = dataclasses.replace(
+        throughput.FULL, ppo_task="all", ppo_envs=(1024, 4096), ppo_extra_tasks=("goto_goal", "toggle")
+    )
+    assert throughput._ppo_runs(cfg) == [("all", 1024), ("all", 4096), ("goto_goal", 1024), ("toggle", 1024)]
+    assert throughput._ppo_runs(dataclasses.replace(cfg, ppo_extra_tasks=())) == [("all", 1024), ("all", 4096)]
