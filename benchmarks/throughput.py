@@ -489,7 +489,7 @@ def ppo_suite(cfg: BenchConfig) -> list[dict]:
         try:
             result = measure_ppo(n, cfg.ppo_steps, cfg.ppo_updates, task=task, pool_size=cfg.ppo_pool_size,
                                  num_devices=n_dev, seed=cfg.seed)
-            rows.append(record("ppo", _ppo_name(task, n_dev), PPO_VIEW, n, task=task, **result))
+            rows.append(record("ppo", _ppo_name(task, n_dev), PPO_VIEW, n, **result))  # result names its task
         except Exception as err:
             rows.append(record("ppo", _ppo_name(task, n_dev), PPO_VIEW, n, task=task,
                                status=f"error: {type(err).__name__}: {err}"))

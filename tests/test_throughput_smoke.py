@@ -112,3 +112,16 @@ def test_ppo_rows_are_the_main_task_at_every_env_count_and_the_extra_tasks_at_th
     )
     assert throughput._ppo_runs(cfg) == [("all", 1024), ("all", 4096), ("goto_goal", 1024), ("toggle", 1024)]
     assert throughput._ppo_runs(dataclasses.replace(cfg, ppo_extra_tasks=())) == [("all", 1024), ("all", 4096)]
+
+
+def test_ppo_suite_rows_name_their_task(throughput, monkeypatch):
+    pytest.importorskip("optax")  # the `train` extra
+
+    def fake_measure(n_envs, num_steps, updates, *, task, **kwargs):
+        return dict(task=task, steps_per_s=1.0, samples_per_update=n_envs * num_steps)
+
+    monkeypatch.setattr(throughput, "measure_ppo", fake_measure)
+    cfg = dataclasses.replace(throughput.SMOKE, ppo_devices=1, ppo_extra_tasks=("goto_goal",))
+    rows = throughput.ppo_suite(cfg)
+    assert [(r["task"], r["n_envs"], r["status"]) for r in rows] == [("all", 8, "ok"), ("goto_goal", 8, "ok")]
+    assert rows[1]["env"].startswith("ours: jax PPO, task goto_goal")
