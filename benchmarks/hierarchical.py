@@ -14,10 +14,12 @@ end-to-end `complex` executor alone on the mission (the paper's "No Language Mod
 
 Planners: `free`, `grammar`, `verified` (the embedded SmolLM2 GGUF through planner/llama.py;
 `--model PATH` adds the same modes for a user GGUF), `symbolic` (the exact shortest plan).
-Executors: `all`, `distilled`, `complex` (checkpoints; `NAME=PATH` overrides the default
-checkpoints/NAME; a missing checkpoint skips its rows with a note), `oracle` (the BFS expert of
-train/oracle.py on the true state: a perfect executor). The default rows are the paper's table
-and its ceilings: {verified, symbolic} x {all, distilled, oracle}, and complex end-to-end.
+Executors: `all`, `distilled`, `plan_tuned`, `complex` (checkpoints; `NAME=PATH` overrides the
+default checkpoints/NAME; a missing checkpoint skips its rows with a note), `oracle` (the BFS
+expert of train/oracle.py on the true state: a perfect executor). `plan_tuned` is ours, beyond
+the paper: the distilled executor fine-tuned with PPO on the subtask hand-overs of complex
+missions (train/plan_states.py). The default rows are the paper's table and its ceilings:
+{verified, symbolic} x {all, distilled, plan_tuned, oracle}, and complex end-to-end.
 
 Output: Table 10 (mean reward x 100 and success rate with 95% intervals, the paper's numbers
 beside), Table 11 (the first 10 episodes), failure attribution per row (invalid plan,
@@ -63,10 +65,10 @@ from train.hierarchy import ATTRIBUTIONS, EXECUTOR, TIMEOUT_FAIL, Executor, Loop
 
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")
-EXECUTORS = ("all", "distilled", "complex", "oracle")
-CHECKPOINT_DEFAULTS = {"all": "checkpoints/all", "distilled": "checkpoints/distilled", "complex": "checkpoints/complex"}
+EXECUTORS = ("all", "distilled", "plan_tuned", "complex", "oracle")
+CHECKPOINT_DEFAULTS = {name: f"checkpoints/{name}" for name in ("all", "distilled", "plan_tuned", "complex")}
 DEFAULT_PLANNERS = "verified,symbolic"
-DEFAULT_EXECUTORS = "all,distilled,complex,oracle"
+DEFAULT_EXECUTORS = "all,distilled,plan_tuned,complex,oracle"
 TASK = "complex"
 
 # SPEC Part B 8: Table 10 (mean reward x 100; likely 10-episode means) and Table 11 (the first 10 episodes).

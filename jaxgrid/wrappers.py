@@ -5,6 +5,10 @@ reset inside `where` would be computed for every env on every step. Instead a po
 P layouts (with their first observations) is generated up front; a finished env copies
 a random pool row, which costs one row gather. `refresh_pool` regenerates a slice of
 the pool (call it between rollouts) so that training keeps seeing new layouts.
+
+A pool can also hold fixed start states after its fresh rows (`with_fixed_rows`): any world
+states, e.g. the subtask hand-overs of complex missions (train/plan_states.py). A reset then
+draws a fixed row with probability `fixed_prob`; `refresh_pool` never overwrites them.
 """
 
 from __future__ import annotations
@@ -24,9 +28,23 @@ N_FRAMES = 4
 
 @struct.dataclass
 class LayoutPool:
-    states: EnvState  # leading axis = pool size
+    """states, obs: leading axis = pool size. Rows [0, fresh) are the refreshable layouts, the
+    rest fixed start states (none when `fresh` is None); fixed_prob: the chance that a reset
+    draws a fixed row. Both are static (a plain pool samples exactly as before)."""
+
+    states: EnvState
     obs: Observation
     cursor: jax.Array  # next row that `refresh_pool` overwrites
+    fresh: int | None = struct.field(pytree_node=False, default=None)
+    fixed_prob: float = struct.field(pytree_node=False, default=0.0)
+
+    @property
+    def size(self) -> int:
+        return self.states.step_count.shape[0]
+
+    @property
+    def fresh_rows(self) -> int:
+        return self.size if self.fresh is None else self.fresh
 
 
 @partial(jax.jit, static_argnames=("params", "size"))
@@ -37,17 +55,37 @@ def make_pool(key: jax.Array, params: EnvParams, size: int) -> LayoutPool:
 
 @partial(jax.jit, static_argnames=("params", "count"))
 def refresh_pool(key: jax.Array, pool: LayoutPool, params: EnvParams, count: int) -> LayoutPool:
-    """Regenerate `count` consecutive rows (cyclically) starting at the cursor."""
-    size = pool.states.step_count.shape[0]
+    """Regenerate `count` consecutive fresh rows (cyclically) starting at the cursor."""
+    size = pool.fresh_rows
     if not 0 < count <= size:
-        raise ValueError(f"refresh count must be in 1..{size} (the pool size), got {count}")
+        raise ValueError(f"refresh count must be in 1..{size} (the pool's fresh rows), got {count}")
     states, obs = jax.vmap(reset, in_axes=(0, None))(jax.random.split(key, count), params)
     rows = (pool.cursor + jnp.arange(count)) % size
     put = lambda old, new: old.at[rows].set(new)  # noqa: E731
-    return LayoutPool(
+    return pool.replace(
         states=jax.tree.map(put, pool.states, states),
         obs=jax.tree.map(put, pool.obs, obs),
         cursor=(pool.cursor + count) % size,
+    )
+
+
+def with_fixed_rows(pool: LayoutPool, states: EnvState, obs: Observation, fixed_prob: float) -> LayoutPool:
+    """`pool` with fixed start states (leading axis F) appended after its fresh rows; a reset
+    draws one of them with probability `fixed_prob` (in (0, 1]), a fresh layout otherwise."""
+    if pool.fresh is not None:
+        raise ValueError("this pool already holds fixed rows")
+    if not 0.0 < fixed_prob <= 1.0:
+        raise ValueError(f"fixed_prob must be in (0, 1], got {fixed_prob!r}")
+    count = states.step_count.shape[0]
+    if count == 0:
+        raise ValueError("no fixed start states given")
+    cat = lambda a, b: jnp.concatenate([a, jnp.asarray(b, a.dtype)])  # noqa: E731
+    return LayoutPool(
+        states=jax.tree.map(cat, pool.states, states),
+        obs=jax.tree.map(cat, pool.obs, obs),
+        cursor=pool.cursor,
+        fresh=pool.size,
+        fixed_prob=float(fixed_prob),
     )
 
 
@@ -57,7 +95,16 @@ def _pool_row(pool: LayoutPool, row) -> tuple[EnvState, Observation]:
 
 
 def _random_rows(key: jax.Array, pool: LayoutPool, shape=()) -> jax.Array:
-    return jax.random.randint(key, shape, 0, pool.states.step_count.shape[0])
+    if pool.fresh is None:
+        return jax.random.randint(key, shape, 0, pool.size)
+    # one uniform draw picks the part (u < p: fixed) and the row within it
+    n_fresh, n_fixed, p = pool.fresh, pool.size - pool.fresh, pool.fixed_prob
+    u = jax.random.uniform(key, shape)
+    if p >= 1.0:
+        return n_fresh + jnp.minimum((u * n_fixed).astype(jnp.int32), n_fixed - 1)
+    fixed = n_fresh + jnp.minimum((u / p * n_fixed).astype(jnp.int32), n_fixed - 1)
+    fresh = jnp.minimum(((u - p) / (1.0 - p) * n_fresh).astype(jnp.int32), n_fresh - 1)
+    return jnp.where(u < p, fixed, fresh)
 
 
 def reset_from_pool(key: jax.Array, pool: LayoutPool) -> tuple[EnvState, Observation]:

@@ -66,7 +66,7 @@ import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import checkpoint as ckpt
-from train import curves, distributed
+from train import curves, distributed, plan_states
 from train.network import ActorCritic, NetworkConfig, init_params
 
 RECENT = 100  # episodes in the running mean of the progress line
@@ -98,6 +98,9 @@ class PPOConfig:
     pool_refresh: int = 256  # fresh layouts written into the pool after every update
     seed: int = 42
     room_counts: tuple[int, ...] | None = None  # None = the task's default (2, 3, 4)
+    # fixed start states (train/plan_states.py) that this share of the episodes starts from
+    start_states: str | None = None
+    start_fraction: float = 0.5
     network: NetworkConfig = NetworkConfig()
 
     def __post_init__(self):
@@ -113,6 +116,8 @@ class PPOConfig:
             raise ValueError(f"num_steps must be <= max_steps ({self.env_params().max_steps}), got {self.num_steps}")
         if not 0 < self.pool_refresh <= self.pool_size:
             raise ValueError(f"pool_refresh must be in 1..pool_size ({self.pool_size}), got {self.pool_refresh}")
+        if not 0.0 < self.start_fraction <= 1.0:
+            raise ValueError(f"start_fraction must be in (0, 1], got {self.start_fraction}")
 
     @property
     def batch_size(self) -> int:
@@ -333,6 +338,10 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
     tx = make_optimizer(cfg)
     default_hp = Hyperparams.from_config(cfg)
     ids = task_mission_ids(env_params)
+    starts = None
+    if cfg.start_states is not None:  # loaded once per compiled run; their missions join the table
+        starts = plan_states.load(cfg.start_states, env_params.see_through_walls)[:2]
+        ids = np.union1d(ids, np.unique(starts[0].mission_id)).astype(np.int32)
     n_envs, n_steps = cfg.num_envs, cfg.num_steps
     vstep = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
 
@@ -358,6 +367,8 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
         # so the layout generator is compiled once per run
         shapes = jax.eval_shape(lambda k: W.make_pool(k, env_params, cfg.pool_size), k_run)
         pool = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        if starts is not None:
+            pool = W.with_fixed_rows(pool, *starts, cfg.start_fraction)
         if mesh is not None:
             pool, k_run = distributed.put((pool, k_run), NamedSharding(mesh, P()))
         for _ in range(-(-cfg.pool_size // cfg.pool_refresh)):
@@ -787,6 +798,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         f"train/pbt.py writes; keys: {', '.join(HYPER_FIELDS)}")
     p.add_argument("--rooms", default=None, help="room counts to draw from, e.g. 1 or 2,3,4 (default: the task's)")
     p.add_argument("--pool-size", type=int, default=d.pool_size)
+    p.add_argument("--start-states", default=None, metavar="FILE",
+                   help="also start episodes from these fixed states (train/plan_states.py: complex-mission subtask hand-overs)")
+    p.add_argument("--start-fraction", type=float, default=d.start_fraction,
+                   help=f"share of the episodes that start from --start-states (default {d.start_fraction})")
     p.add_argument("--devices", type=int, default=None, help="data-parallel over the first N devices (default all)")
     p.add_argument("--updates-per-call", type=int, default=1)
     p.add_argument("--ckpt-minutes", type=float, default=5.0)
@@ -819,6 +834,7 @@ def config_from_args(args) -> PPOConfig:
         num_steps=args.num_steps, num_epochs=args.epochs, num_minibatches=args.minibatches,
         lr_init=args.lr_init, lr_final=args.lr_final, ent_coef=args.ent_coef, seed=args.seed,
         room_counts=rooms, pool_size=args.pool_size, pool_refresh=min(PPOConfig.pool_refresh, args.pool_size),
+        start_states=args.start_states, start_fraction=args.start_fraction,
     ), **overrides})  # fmt: skip
 
 

@@ -1,0 +1,107 @@
+"""Complex-mission subtask starts (train/plan_states.py) and the pool's fixed rows that train on them."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxgrid
+from jaxgrid import wrappers as W
+from jaxgrid.constants import KEY
+from jaxgrid.missions import KIND_NAMES, MISSION_KIND
+from train import evaluate as ev
+from train import plan_states as ps
+from train import ppo
+
+EPISODES = 12
+
+
+@pytest.fixture(scope="module")
+def starts(tmp_path_factory):
+    """The hand-overs of 12 complex missions (symbolic planner + oracle), saved and loaded back."""
+    states, summary = ps.collect(EPISODES, seed=3, chunk=EPISODES, log=lambda *_: None)
+    path = ps.save(tmp_path_factory.mktemp("starts") / "starts.npz", states, summary)
+    return states, summary, path
+
+
+def test_every_episode_hands_over_its_subtasks_as_fresh_starts(starts):
+    states, summary, _ = starts
+    kinds = np.asarray(MISSION_KIND)[np.asarray(states.mission_id)]
+    # every symbolic plan ends with "go to goal", and the oracle finishes every plan
+    assert summary["oracle_success"] == 1.0
+    assert summary["starts_by_kind"]["goto_goal"] == EPISODES == (kinds == KIND_NAMES.index("goto_goal")).sum()
+    assert summary["starts"] == kinds.size > EPISODES  # some missions need a key, a box or a door first
+    assert np.all(np.asarray(states.step_count) == 0) and not np.any(np.asarray(states.toggled_target))
+    # mid-mission states: some subtask starts with a key already in hand (toggle its locked door)
+    toggles = kinds == KIND_NAMES.index("toggle")
+    assert np.any(np.asarray(states.carrying[:, 0])[toggles] == KEY)
+
+
+def test_the_oracle_completes_every_start_as_its_own_subtask_episode(starts):
+    """The snapshots are consistent worlds: each subtask is achievable from its start."""
+    states, _, path = starts
+    loaded, obs, _ = ps.load(path)
+    result = ev.run_episodes(ev.oracle_policy, None, jaxgrid.params_for_task("complex"), (loaded, obs), jax.random.key(0))
+    assert np.all(result["reward"] > 0), np.flatnonzero(result["reward"] <= 0)
+
+
+def test_save_load_round_trip_and_clear_errors(starts, tmp_path):
+    states, summary, path = starts
+    loaded, obs, meta = ps.load(path)
+    assert meta == summary
+    for name, value in vars(states).items():
+        np.testing.assert_array_equal(np.asarray(getattr(loaded, name)), np.asarray(value))
+    assert obs.image.shape == (summary["starts"], 7, 7, 3)
+    with pytest.raises(ps.StartStatesError, match="does not exist"):
+        ps.load(tmp_path / "missing.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip file")
+    with pytest.raises(ps.StartStatesError, match="cannot read"):
+        ps.load(tmp_path / "junk.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(ps.StartStatesError, match="not a start-state file"):
+        ps.load(tmp_path / "other.npz")
+
+
+def test_fixed_rows_are_drawn_at_their_rate_and_never_refreshed(starts):
+    states, _, path = starts
+    loaded, obs, _ = ps.load(path)
+    params = jaxgrid.EnvParams()
+    pool = W.with_fixed_rows(W.make_pool(jax.random.key(0), params, 8), loaded, obs, 0.25)
+    assert pool.size == 8 + len(loaded.step_count) and pool.fresh_rows == 8
+    rows = np.asarray(W._random_rows(jax.random.key(1), pool, (20000,)))
+    assert rows.min() >= 0 and rows.max() < pool.size
+    assert abs((rows >= 8).mean() - 0.25) < 0.02
+    assert len(np.unique(rows[rows >= 8])) == len(loaded.step_count)  # every fixed row is reachable
+    refreshed = W.refresh_pool(jax.random.key(2), pool, params, 8)
+    np.testing.assert_array_equal(np.asarray(refreshed.states.grid[8:]), np.asarray(pool.states.grid[8:]))
+    assert (np.asarray(refreshed.states.grid[:8]) != np.asarray(pool.states.grid[:8])).any()
+    only = W.with_fixed_rows(W.make_pool(jax.random.key(0), params, 8), loaded, obs, 1.0)
+    assert np.all(np.asarray(W._random_rows(jax.random.key(1), only, (1000,))) >= 8)
+    with pytest.raises(ValueError, match="fixed_prob"):
+        W.with_fixed_rows(W.make_pool(jax.random.key(0), params, 8), loaded, obs, 0.0)
+
+
+def test_ppo_runner_starts_episodes_from_the_file(starts):
+    """The fixed rows join the training pool, and their missions the mission table (a toggle-only
+    run also meets the complex missions' go-to-goal and pickup starts)."""
+    _, summary, path = starts
+    cfg = ppo.PPOConfig(task="toggle", num_envs=8, num_steps=4, num_minibatches=2, pool_size=8, pool_refresh=8,
+                        start_states=str(path), start_fraction=1.0)  # fmt: skip
+    fns = ppo.make_update(cfg)
+    runner = fns.init_runner(jax.random.key(0))
+    assert runner.pool.size == 8 + summary["starts"]
+    # with fraction 1 every env starts on a loaded state, whose missions come from the file
+    loaded, _, _ = ps.load(path)
+    file_grids = np.asarray(loaded.grid).reshape(len(loaded.grid), -1)
+    env_grids = np.asarray(runner.env.env.grid).reshape(8, -1)
+    assert all((file_grids == g).all(axis=1).any() for g in env_grids)
+    runner, metrics = jax.jit(fns.update)(runner)
+    assert np.isfinite(float(metrics["total_loss"]))
+    with pytest.raises(ValueError, match="start_fraction"):
+        ppo.PPOConfig(start_states=str(path), start_fraction=1.5)
+
+
+def test_collection_keys_differ_from_the_eval_keys():
+    a = jax.random.key_data(ps.collection_keys(4, ev.EVAL_SEED))
+    b = jax.random.key_data(ev.eval_keys("complex", 4))
+    assert not jnp.any(jnp.all(a == b, axis=-1))
