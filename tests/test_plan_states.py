@@ -7,7 +7,7 @@ import pytest
 
 import jaxgrid
 from jaxgrid import wrappers as W
-from jaxgrid.constants import KEY
+from jaxgrid.constants import DONE, KEY
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import evaluate as ev
 from train import plan_states as ps
@@ -27,7 +27,8 @@ def starts(tmp_path_factory):
 def test_every_episode_hands_over_its_subtasks_as_fresh_starts(starts):
     states, summary, _ = starts
     kinds = np.asarray(MISSION_KIND)[np.asarray(states.mission_id)]
-    # every symbolic plan ends with "go to goal", and the oracle finishes every plan
+    # every symbolic plan ends with "go to goal", and on these episodes the oracle finishes every plan
+    # (over 20,000 it times out on 0.05%)
     assert summary["oracle_success"] == 1.0
     assert summary["starts_by_kind"]["goto_goal"] == EPISODES == (kinds == KIND_NAMES.index("goto_goal")).sum()
     assert summary["starts"] == kinds.size > EPISODES  # some missions need a key, a box or a door first
@@ -88,15 +89,18 @@ def test_ppo_runner_starts_episodes_from_the_file(starts):
     cfg = ppo.PPOConfig(task="toggle", num_envs=8, num_steps=4, num_minibatches=2, pool_size=8, pool_refresh=8,
                         start_states=str(path), start_fraction=1.0)  # fmt: skip
     fns = ppo.make_update(cfg)
+    loaded, _, _ = ps.load(path)
+    assert set(np.unique(loaded.mission_id)) <= set(fns.mission_ids.tolist())
+    assert set(ppo.task_mission_ids(cfg.env_params()).tolist()) <= set(fns.mission_ids.tolist())
     runner = fns.init_runner(jax.random.key(0))
     assert runner.pool.size == 8 + summary["starts"]
-    # with fraction 1 every env starts on a loaded state, whose missions come from the file
-    loaded, _, _ = ps.load(path)
+    # with fraction 1 every env starts on a loaded state, and an env that ends its episode restarts on one
     file_grids = np.asarray(loaded.grid).reshape(len(loaded.grid), -1)
-    env_grids = np.asarray(runner.env.env.grid).reshape(8, -1)
-    assert all((file_grids == g).all(axis=1).any() for g in env_grids)
-    runner, metrics = jax.jit(fns.update)(runner)
-    assert np.isfinite(float(metrics["total_loss"]))
+    on_file = lambda grids: all((file_grids == g).all(axis=1).any() for g in np.asarray(grids).reshape(8, -1))  # noqa: E731
+    assert on_file(runner.env.env.grid)
+    done = jnp.full(8, DONE, jnp.int32)
+    stepped, *_ = W.vec_train_step(jax.random.key(1), runner.env, done, cfg.env_params(), runner.pool)
+    assert np.all(np.asarray(stepped.env.step_count) == 0) and on_file(stepped.env.grid)
     with pytest.raises(ValueError, match="start_fraction"):
         ppo.PPOConfig(start_states=str(path), start_fraction=1.5)
 

@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     for name, count in summary["starts_by_kind"].items():
         print(f"{name:<12} {count:>8,}")
     print(f"{'total':<12} {summary['starts']:>8,}   from {summary['episodes']:,} episodes "
-          f"(oracle success {100 * summary['oracle_success']:.1f}%, {summary['collect_s']:.0f} s) -> {args.out}")  # fmt: skip
+          f"(oracle success {100 * summary['oracle_success']:.2f}%, {summary['collect_s']:.0f} s) -> {args.out}")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(summary, indent=2))
     return 0

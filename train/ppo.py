@@ -488,6 +488,7 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
         return runner, dict(metrics, **stats)
 
     fns = PPOFunctions(cfg, mesh, init_runner, rollout, learn, update, refresh)
+    fns.mission_ids = ids  # the missions whose GRU embedding a gradient step computes
     return fns
 
 
