@@ -110,7 +110,7 @@ class Rollout:
     missions: jax.Array
 
 
-def _where(mask, new, old):
+def select_rows(mask, new, old):
     """Per-env select over two pytrees with leading axis E."""
     return jax.tree.map(lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
@@ -146,8 +146,8 @@ def _assign_fn(env_params: jaxgrid.EnvParams, reset_stack: bool):
             stacked = jax.vmap(W.stack_first)(obs)
         fresh = mask & (plan_len > 0)
         new = ro.replace(
-            env=_where(fresh, env, ro.env),
-            obs=_where(fresh, stacked, ro.obs),
+            env=select_rows(fresh, env, ro.env),
+            obs=select_rows(fresh, stacked, ro.obs),
             plan=jnp.where(mask[:, None], plan, ro.plan),
             plan_len=jnp.where(mask, plan_len, ro.plan_len),
             k=jnp.where(mask, 0, ro.k),
@@ -193,13 +193,13 @@ def _segment_fn(policy, env_params: jaxgrid.EnvParams, reset_stack: bool):
             has_next = switch & (k < ro.plan_len)
             next_mission = jnp.take_along_axis(ro.plan, jnp.clip(k, 0, ro.plan.shape[1] - 1)[:, None], axis=1)[:, 0]
             env2, obs2 = set_mission(env, next_mission, env_params)
-            env, obs = _where(has_next, env2, env), _where(has_next, obs2, obs)
+            env, obs = select_rows(has_next, env2, env), select_rows(has_next, obs2, obs)
             stacked = push(ro.obs, obs, has_next & reset_stack)
 
             status = jnp.select([goal, truncated, switch & ~has_next], [GOAL, TIMEOUT, PLAN_OUT], RUNNING)
             new = ro.replace(
-                env=_where(active, env, ro.env),
-                obs=_where(active, stacked, ro.obs),
+                env=select_rows(active, env, ro.env),
+                obs=select_rows(active, stacked, ro.obs),
                 k=jnp.where(active, k, ro.k),
                 status=jnp.where(active, status, ro.status),
                 reward=ro.reward + jnp.where(active, r, 0.0),

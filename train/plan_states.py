@@ -37,6 +37,7 @@ import numpy as np
 import jaxgrid
 from jaxgrid.constants import DONE
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
+from train.hierarchy import select_rows
 
 TASK = "complex"
 FORMAT = "jaxgrid-start-states/1"
@@ -44,10 +45,6 @@ FORMAT = "jaxgrid-start-states/1"
 
 class StartStatesError(ValueError):
     """A start-state file that is missing, unreadable or not of this format."""
-
-
-def _where(mask, new, old):
-    return jax.tree.map(lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
 @functools.lru_cache(maxsize=None)
@@ -64,10 +61,10 @@ def _replay_fn(params: jaxgrid.EnvParams):
             action, mission = x
             live = mission >= 0
             handover = live & (previous == DONE)  # the loop hands over a subtask at t=0 and after every `done`
-            state = _where(handover, set_mission(state, jnp.maximum(mission, 0), params)[0], state)
+            state = select_rows(handover, set_mission(state, jnp.maximum(mission, 0), params)[0], state)
             snapshot = state
             stepped = step(None, state, jnp.maximum(action, 0), params)[0]
-            return (_where(live, stepped, state), action), (snapshot, handover)
+            return (select_rows(live, stepped, state), action), (snapshot, handover)
 
         first = jnp.full(actions.shape[0], DONE, jnp.int32)
         _, (snapshots, handovers) = jax.lax.scan(body, (states, first), (actions.T, missions.T))
