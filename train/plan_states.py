@@ -1,7 +1,7 @@
 """Subtask start states of complex missions: where the hierarchical loop hands the executor a subtask.
 
     python train/plan_states.py --episodes 20000 --out runs/plan_starts.npz
-    python train/ppo.py --task all --start-states runs/plan_starts.npz --start-fraction 0.75 ...
+    python train/ppo.py --task all --start-states runs/plan_starts.npz --start-fraction 1.0 ...
 
 Why. The subtask executors train, as in the paper, on fresh worlds whose between-room doors
 are never locked, each subtask from a fresh start with empty hands. In a complex mission the
