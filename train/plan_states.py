@@ -110,7 +110,8 @@ def collect(episodes: int, seed: int = 0, chunk: int = 2000, log=print) -> tuple
             missions[i, : len(episode.missions)] = episode.missions
         snapshots, handovers = _replay_fn(replay_params)(states, jnp.asarray(actions), jnp.asarray(missions))
         t, e = np.nonzero(np.asarray(handovers))
-        parts.append(jax.tree.map(lambda a: np.asarray(a)[t, e], snapshots))
+        # gather the hand-over rows where the snapshots are; only those come to the host
+        parts.append(jax.device_get(jax.tree.map(lambda a: a[t, e], snapshots)))
         rewards += [episode.reward for episode in logs]
         log(f"[plan_states] {lo + len(logs):,}/{episodes:,} episodes, {sum(len(p.step_count) for p in parts):,} "
             f"starts, {time.perf_counter() - start:.0f} s")  # fmt: skip
