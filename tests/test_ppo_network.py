@@ -1,5 +1,5 @@
 """The executor network: shapes and dtypes, the SPEC B3 initialisation, and one GRU pass per
-forward call over the distinct missions (never per sample)."""
+forward call over the distinct mission prefixes (never per sample)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.build import build_state
-from train.network import ActorCritic, MissionGRU, dummy_obs, init_params, param_count
+from train.network import ActorCritic, MissionGRU, chain_tree, dummy_obs, init_params, param_count, prefix_tree
 
 
 @pytest.fixture(scope="module")
@@ -38,16 +38,6 @@ def _eqns(jaxpr):
                 inner = getattr(sub, "jaxpr", sub)
                 if hasattr(inner, "eqns"):
                     yield from _eqns(inner)
-
-
-def scans(fn, *args):
-    """(length, carry shapes) of every scan in fn's jaxpr."""
-    jaxpr = jax.make_jaxpr(fn)(*args).jaxpr
-    return [
-        (e.params["length"], [v.aval.shape for v in e.outvars[: e.params["num_carry"]]])
-        for e in _eqns(jaxpr)
-        if e.primitive.name == "scan"
-    ]
 
 
 def test_output_shapes(net):
@@ -100,15 +90,42 @@ def test_image_encoder_matches_a_native_convolution(net, obs6):
     np.testing.assert_allclose(got, reference(params["image"], image), atol=1e-5)
 
 
+def hidden_matmul_rows(fn, *args, features: int = 128):
+    """Rows of every (rows, H) @ (H, 3H) matmul in fn's jaxpr: the GRU's hidden steps."""
+    jaxpr = jax.make_jaxpr(fn)(*args).jaxpr
+    return [
+        e.invars[0].aval.shape[0]
+        for e in _eqns(jaxpr)
+        if e.primitive.name == "dot_general" and e.invars[1].aval.shape == (features, 3 * features)
+    ]
+
+
 @pytest.mark.parametrize("batch", [8, 640])
-def test_gru_runs_once_per_distinct_mission(net, batch):
+def test_gru_runs_once_per_distinct_mission_prefix(net, batch):
     model, params = net
-    found = scans(lambda p, o: model.apply({"params": p}, o), params, dummy_obs(batch))
-    # exactly one scan: 32 tokens over the 55 missions, whatever the batch size
-    assert found == [(32, [(jaxgrid.NUM_MISSIONS, 128)])]
-    # restricted to the missions a task can produce (goto_goal: one)
-    found = scans(lambda p: model.apply({"params": p}, np.array([54]), method=ActorCritic.mission_table), params)
-    assert found == [(32, [(1, 128)])]
+    tree = prefix_tree(jaxgrid.MISSION_TOKENS)
+    rows = hidden_matmul_rows(lambda p, o: model.apply({"params": p}, o), params, dummy_obs(batch))
+    # 32 token steps, each over the distinct prefixes of that length of the 55 missions, whatever the batch size
+    assert len(rows) == 32 and sum(rows) == tree.num_nodes
+    assert rows[0] == 3 and rows[-1] == jaxgrid.NUM_MISSIONS  # "g", "p", "t" ... 55 distinct strings
+    assert tree.num_nodes < 0.7 * 32 * jaxgrid.NUM_MISSIONS
+    # restricted to the missions a task can produce (goto_goal: one chain)
+    rows = hidden_matmul_rows(lambda p: model.apply({"params": p}, np.array([54]), method=ActorCritic.mission_table), params)
+    assert rows == [1] * 32
+
+
+def test_prefix_tree_structure():
+    tokens = np.array([[1, 2, 3], [1, 2, 4], [1, 5, 0], [1, 2, 3]])
+    tree = prefix_tree(tokens)
+    assert tree.offsets == (0, 1, 3, 6)  # {1}, {12, 15}, {123, 124, 150}
+    np.testing.assert_array_equal(tree.parents[1], [0, 0])
+    np.testing.assert_array_equal(tree.parents[2], [0, 0, 1])
+    np.testing.assert_array_equal(tree.leaf, [0, 1, 2, 0])  # duplicates share a leaf
+    np.testing.assert_array_equal(tokens[tree.node_row, tree.node_step], [1, 2, 5, 3, 4, 0])
+    assert prefix_tree(tokens.copy()) is tree  # cached: one custom_vjp per token table
+    assert chain_tree(3, 4).parents[1:] == (None,) * 3
+    with pytest.raises(ValueError, match="shape"):
+        prefix_tree(np.zeros(3, np.int32))
 
 
 def test_mission_table_gathers_each_samples_own_mission(net, obs6):
@@ -146,15 +163,30 @@ def test_gru_matches_pytorch_convention():
     np.testing.assert_allclose(gru.apply({"params": p}, x), h, atol=1e-5)
 
 
-def test_gru_hand_written_gradient_matches_autodiff():
-    from train.network import _gru_scan, gru_recurrence
+@pytest.mark.parametrize("shared", [True, False])
+def test_gru_hand_written_gradient_matches_autodiff(shared):
+    from train.network import _tree_gru_forward, tree_gru_recurrence
 
+    tokens = np.array([[1, 2, 3, 0, 0], [1, 2, 4, 0, 0], [1, 5, 0, 0, 0], [1, 2, 3, 0, 0]])
+    tree = prefix_tree(tokens) if shared else chain_tree(*tokens.shape)
     k = jax.random.split(jax.random.key(4), 3)
     w_h = jax.random.normal(k[0], (8, 24)) * 0.3
     b_h = jax.random.normal(k[1], (24,)) * 0.3
-    proj = jax.random.normal(k[2], (5, 3, 24))
-    loss = lambda f: lambda *a: (f(*a) ** 3).sum()  # noqa: E731
-    got = jax.grad(loss(gru_recurrence), argnums=(0, 1, 2))(w_h, b_h, proj)
-    want = jax.grad(loss(lambda *a: _gru_scan(*a)[0]), argnums=(0, 1, 2))(w_h, b_h, proj)
+    proj = jax.random.normal(k[2], (tree.num_nodes, 24))
+    loss = lambda f: lambda *a: (f(*a) ** 3 * jnp.arange(1.0, 5.0)[:, None]).sum()  # noqa: E731
+    got = jax.grad(loss(tree_gru_recurrence(tree)), argnums=(0, 1, 2))(w_h, b_h, proj)
+    want = jax.grad(loss(lambda *a: _tree_gru_forward(tree, *a)[0]), argnums=(0, 1, 2))(w_h, b_h, proj)
     for g, w in zip(got, want):
         np.testing.assert_allclose(g, w, atol=1e-5, rtol=1e-5)
+
+
+def test_gru_over_the_prefix_tree_equals_the_gru_per_sequence():
+    tokens = np.array([[1, 2, 3, 0], [1, 2, 4, 0], [3, 1, 0, 0], [1, 2, 3, 0]])
+    x = jax.random.normal(jax.random.key(1), (5, 6))[tokens]  # (4, 4, 6): embedded tokens
+    gru = MissionGRU(8)
+    p = gru.init(jax.random.key(2), x)["params"]
+    per_sequence = gru.apply({"params": p}, x)
+    np.testing.assert_allclose(gru.apply({"params": p}, x, prefix_tree(tokens)), per_sequence, atol=1e-6)
+    d_tree, d_seq = (jax.grad(lambda p, t=t: (gru.apply({"params": p}, x, t) ** 2).sum())(p) for t in (prefix_tree(tokens), None))
+    for a, b in zip(jax.tree.leaves(d_tree), jax.tree.leaves(d_seq)):
+        np.testing.assert_allclose(a, b, atol=1e-5)

@@ -14,7 +14,10 @@ depends on the parameters only. So the GRU runs once per forward call over the d
 missions (all 55, or the few a task can produce) and samples gather their row by
 `mission_id`. A rollout computes the table once for all its steps (`mission_table`), since
 the parameters do not change within it; a gradient step recomputes it, so the GRU is
-trained through the gather.
+trained through the gather. Within the table, missions that start alike ("go to the ",
+"pick up ") share their GRU states up to where they differ: the GRU runs over the tree of
+distinct prefixes (`prefix_tree`: 1,177 states for the 55 x 32 tokens, a third fewer), with
+exactly the per-mission result.
 
 Initialisation follows the original (SB3 `ortho_init` overridden by its `init_weights`):
 convolutions orthogonal with gain sqrt(2); every linear layer N(0, 1) with each output
@@ -89,78 +92,155 @@ def dense(features: int, name: str | None = None) -> nn.Dense:
 # --- modules -------------------------------------------------------------------------
 
 
-def _gru_scan(w_h, b_h, projected):
-    """The recurrence over precomputed input projections (T, M, 3H) -> (final h, per-step residuals)."""
-    h_dim = w_h.shape[0]
+@dataclasses.dataclass(frozen=True, eq=False)
+class PrefixTree:
+    """Which token prefixes a batch of sequences (M, L) shares: the GRU state after a prefix
+    depends on the prefix only, so each distinct prefix is computed once.
 
-    def step(h, x):
-        hh = h @ w_h + b_h
+    Level t holds the distinct prefixes of length t + 1, lexicographically sorted, as nodes
+    `offsets[t]:offsets[t + 1]` of the flat node arrays. `parents[t]` (n_t,) indexes each
+    node's prefix one token shorter in level t - 1 (None where that is the identity, as in
+    every level where no two sequences still share a prefix); `node_row` / `node_step` (N,)
+    locate one sequence element holding each node's last token; `leaf` (M,) is each sequence's
+    node in the last level. Built by `prefix_tree`, cached per token array, compared by identity.
+    """
+
+    parents: tuple[np.ndarray | None, ...]
+    offsets: tuple[int, ...]
+    node_row: np.ndarray
+    node_step: np.ndarray
+    leaf: np.ndarray
+
+    @property
+    def num_nodes(self) -> int:
+        return self.offsets[-1]
+
+
+@functools.lru_cache(maxsize=None)
+def _prefix_tree(tokens_bytes: bytes, shape: tuple[int, int]) -> PrefixTree:
+    tokens = np.frombuffer(tokens_bytes, np.int64).reshape(shape)
+    m, length = shape
+    parents, offsets, rows, steps = [], [0], [], []
+    prev_inverse = np.zeros(m, np.int64)  # every sequence starts at the root
+    for t in range(length):
+        keys = np.stack([prev_inverse, tokens[:, t]], axis=1)  # (parent node, token) names a prefix
+        uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+        parent = uniq[:, 0].astype(np.int32)
+        identity = t > 0 and parent.size == offsets[-1] - offsets[-2] and np.array_equal(parent, np.arange(parent.size))
+        parents.append(None if identity else parent)
+        offsets.append(offsets[-1] + uniq.shape[0])
+        rows.append(first)
+        steps.append(np.full(first.size, t))
+        prev_inverse = inverse.reshape(-1)
+    return PrefixTree(
+        tuple(parents), tuple(offsets), np.concatenate(rows).astype(np.int32), np.concatenate(steps).astype(np.int32),
+        prev_inverse.astype(np.int32),
+    )
+
+
+def prefix_tree(tokens: np.ndarray) -> PrefixTree:
+    """The `PrefixTree` of integer token sequences (M, L) (a static NumPy array)."""
+    tokens = np.ascontiguousarray(tokens, np.int64)
+    if tokens.ndim != 2:
+        raise ValueError(f"prefix_tree expects (sequences, length) tokens, got shape {tokens.shape}")
+    return _prefix_tree(tokens.tobytes(), tokens.shape)
+
+
+def chain_tree(m: int, length: int) -> PrefixTree:
+    """The tree of M sequences that share nothing (each is its own chain of `length` nodes)."""
+    return prefix_tree(np.arange(m)[:, None] * np.ones((1, length), np.int64))
+
+
+def _tree_gru_forward(tree: PrefixTree, w_h, b_h, projected):
+    """PyTorch's GRU over the tree: projected (N, 3H) = x W_i + b_i per node -> (leaf states (M, H), residuals)."""
+    h_dim = w_h.shape[0]
+    h = None  # the root's state is zero
+    saved = []
+    for t, parent in enumerate(tree.parents):
+        x = projected[tree.offsets[t] : tree.offsets[t + 1]]
+        hp = jnp.zeros((x.shape[0], h_dim), x.dtype) if h is None else (h if parent is None else h[parent])
+        hh = hp @ w_h + b_h
         r = jax.nn.sigmoid(x[:, :h_dim] + hh[:, :h_dim])
         z = jax.nn.sigmoid(x[:, h_dim : 2 * h_dim] + hh[:, h_dim : 2 * h_dim])
         hn = hh[:, 2 * h_dim :]
         n = jnp.tanh(x[:, 2 * h_dim :] + r * hn)
-        return (1.0 - z) * n + z * h, (h, r, z, n, hn)
-
-    h0 = jnp.zeros((projected.shape[1], h_dim), projected.dtype)
-    # unrolled: the 32 small steps fuse (2-3x faster than a loop on XLA:CPU)
-    return jax.lax.scan(step, h0, projected, unroll=True)
-
-
-@jax.custom_vjp
-def gru_recurrence(w_h, b_h, projected):
-    """PyTorch's GRU recurrence: projected (T, M, 3H) = x_t W_i + b_i (gates r, z, n) -> final h (M, H).
-
-    A hand-written backward (cuDNN style): the reverse loop only propagates dh and stores the
-    gate gradients; the weight gradient is then one (H, T M) @ (T M, 3H) matmul, instead of
-    T small accumulations inside the loop (about 2x faster for the 55 x 32-token table)."""
-    return _gru_scan(w_h, b_h, projected)[0]
+        h = (1.0 - z) * n + z * hp
+        saved.append((hp, r, z, n, hn))
+    residuals = tuple(jnp.concatenate(parts) for parts in zip(*saved))  # each (N, .)
+    return h[tree.leaf], residuals
 
 
-def _gru_fwd(w_h, b_h, projected):
-    h, residuals = _gru_scan(w_h, b_h, projected)
-    return h, (w_h, residuals)
+@functools.lru_cache(maxsize=None)
+def tree_gru_recurrence(tree: PrefixTree):
+    """f(w_h, b_h, projected (N, 3H)) -> final states (M, H), with a hand-written backward.
 
+    The backward (cuDNN style) walks the levels in reverse, only propagating dh (summed into
+    each parent over its children) and keeping the gate gradients; the weight gradient is
+    then one (H, N) @ (N, 3H) matmul instead of one small accumulation per level. The python
+    loops unroll: the small per-level steps fuse (2-3x faster than a scan on XLA:CPU)."""
 
-def _gru_bwd(saved, dh):
-    w_h, (h_prev, r, z, n, hn) = saved
+    # (n_{t-1}, n_t) 0/1 matrices: the sum over each parent's children as a matmul, not a scatter
+    child_sum = [
+        None if p is None or t == 0 else (np.arange(tree.offsets[t] - tree.offsets[t - 1])[:, None] == p).astype(np.float32)
+        for t, p in enumerate(tree.parents)
+    ]
+    n_last = tree.offsets[-1] - tree.offsets[-2]
+    leaf_sum = (np.arange(n_last)[:, None] == tree.leaf).astype(np.float32)  # (n_last, M)
 
-    def step(dh, res):
-        hp, r, z, n, hn = res
-        da_n = dh * (1.0 - z) * (1.0 - n * n)
-        da_z = dh * (hp - n) * z * (1.0 - z)
-        da_r = da_n * hn * r * (1.0 - r)
-        d_hh = jnp.concatenate([da_r, da_z, da_n * r], axis=-1)
-        d_proj = jnp.concatenate([da_r, da_z, da_n], axis=-1)
-        return dh * z + d_hh @ w_h.T, (d_hh, d_proj)
+    @jax.custom_vjp
+    def f(w_h, b_h, projected):
+        return _tree_gru_forward(tree, w_h, b_h, projected)[0]
 
-    _, (d_hh, d_proj) = jax.lax.scan(step, dh, (h_prev, r, z, n, hn), reverse=True)
-    t, m, h_dim = h_prev.shape
-    d_w_h = h_prev.reshape(t * m, h_dim).T @ d_hh.reshape(t * m, 3 * h_dim)
-    return d_w_h, d_hh.sum(axis=(0, 1)), d_proj
+    def fwd(w_h, b_h, projected):
+        out, residuals = _tree_gru_forward(tree, w_h, b_h, projected)
+        return out, (w_h, residuals)
 
+    def bwd(saved, d_out):
+        w_h, (hp_all, r_all, z_all, n_all, hn_all) = saved
+        dh = leaf_sum @ d_out
+        d_hh_parts, d_proj_parts = [], []
+        for t in reversed(range(len(tree.parents))):
+            sl = slice(tree.offsets[t], tree.offsets[t + 1])
+            hp, r, z, n, hn = hp_all[sl], r_all[sl], z_all[sl], n_all[sl], hn_all[sl]
+            da_n = dh * (1.0 - z) * (1.0 - n * n)
+            da_z = dh * (hp - n) * z * (1.0 - z)
+            da_r = da_n * hn * r * (1.0 - r)
+            d_hh = jnp.concatenate([da_r, da_z, da_n * r], axis=-1)
+            d_hh_parts.append(d_hh)
+            d_proj_parts.append(jnp.concatenate([da_r, da_z, da_n], axis=-1))
+            if t > 0:
+                d_hp = dh * z + d_hh @ w_h.T
+                dh = d_hp if child_sum[t] is None else child_sum[t] @ d_hp
+        d_hh_all = jnp.concatenate(d_hh_parts[::-1])
+        return hp_all.T @ d_hh_all, d_hh_all.sum(axis=0), jnp.concatenate(d_proj_parts[::-1])
 
-gru_recurrence.defvjp(_gru_fwd, _gru_bwd)
+    f.defvjp(fwd, bwd)
+    return f
 
 
 class MissionGRU(nn.Module):
     """PyTorch-convention GRU over a batch of sequences; returns the final hidden state.
 
-    inputs (M, L, E) float -> (M, features). The input projections of all L steps are one
-    matmul; each step does one fused (features -> 3 features) hidden matmul.
+    inputs (M, L, E) float -> (M, features). With `tree` (the `prefix_tree` of the tokens
+    the inputs embed), each distinct prefix is computed once; without, every sequence is its
+    own chain. The input projections of all nodes are one matmul; each level does one fused
+    (features -> 3 features) hidden matmul.
     """
 
     features: int
 
     @nn.compact
-    def __call__(self, inputs: jax.Array) -> jax.Array:
+    def __call__(self, inputs: jax.Array, tree: PrefixTree | None = None) -> jax.Array:
         h_dim = self.features
         init = symmetric_uniform(1.0 / math.sqrt(h_dim))
         w_i = self.param("w_i", init, (inputs.shape[-1], 3 * h_dim))
         b_i = self.param("b_i", init, (3 * h_dim,))
         w_h = self.param("w_h", init, (h_dim, 3 * h_dim))
         b_h = self.param("b_h", init, (3 * h_dim,))
-        projected = jnp.swapaxes(inputs @ w_i + b_i, 0, 1)  # (L, M, 3H)
-        return gru_recurrence(w_h, b_h, projected)
+        if tree is None:
+            tree = chain_tree(*inputs.shape[:2])
+        nodes = inputs[tree.node_row, tree.node_step]  # (N, E): each node's own token
+        return tree_gru_recurrence(tree)(w_h, b_h, nodes @ w_i + b_i)
 
 
 def _shift_matrix(width: int) -> np.ndarray:
@@ -251,7 +331,8 @@ class ActorCritic(nn.Module):
     def mission_table(self, ids: np.ndarray = ALL_MISSIONS) -> jax.Array:
         """(55, gru_features): the GRU's final state for the missions `ids` (a static NumPy array), zero rows elsewhere."""
         ids = np.asarray(ids, np.int32)
-        hidden = self.gru(self.embed(jnp.asarray(MISSION_TOKENS[ids])))
+        tokens = MISSION_TOKENS[ids]
+        hidden = self.gru(self.embed(jnp.asarray(tokens)), prefix_tree(tokens))
         return jnp.zeros((NUM_MISSIONS, self.config.gru_features), hidden.dtype).at[ids].set(hidden)
 
     def features(self, obs: StackedObservation, table: jax.Array | None = None) -> jax.Array:
