@@ -110,6 +110,43 @@ def test_kl_is_zero_for_equal_distributions_and_positive_otherwise():
     np.testing.assert_allclose(D.kl_divergence(one_hot, other), -np.log(q[np.arange(32), np.arange(32) % 7]), rtol=1e-4)
 
 
+def test_sharpened_teacher_keeps_its_argmax_and_loses_entropy():
+    p = jax.nn.softmax(jax.random.normal(jax.random.key(0), (64, 7)) * 2)
+    assert D.sharpen(p, 1.0) is p
+    sharp = D.sharpen(p, 0.5)
+    np.testing.assert_allclose(sharp.sum(-1), 1.0, atol=1e-6)
+    np.testing.assert_array_equal(sharp.argmax(-1), p.argmax(-1))
+    np.testing.assert_allclose(sharp, p**2 / (p**2).sum(-1, keepdims=True), rtol=1e-4)  # T = 1/2: p^2, renormalised
+    entropy = lambda q: -(q * np.log(q)).sum(-1)  # noqa: E731
+    assert np.all(entropy(np.asarray(sharp)) < entropy(np.asarray(p)))
+    np.testing.assert_allclose(D.sharpen(jax.nn.one_hot(jnp.arange(4), 7), 0.3), jax.nn.one_hot(jnp.arange(4), 7), atol=1e-6)
+
+
+def test_kind_weights_and_temperature_reach_the_learners_loss(teachers, dataset):
+    """The learner's held-out KL is the kind-weighted mean of the per-sample KL to the sharpened teacher."""
+    data, _ = dataset
+    params = peaked_random_params(11)
+    rows, weight = D.eval_batches(np.arange(len(data)), 64)
+    q_logits = jnp.log(jnp.asarray(policy_probs(TINY_NET, params, data.obs)))
+    weights, temperature = (3.0, 1.0, 0.5, 2.0), 0.5
+    per_sample = np.asarray(D.kl_divergence(D.sharpen(jnp.asarray(data.probs), temperature), q_logits))
+    w = np.asarray(weights)[data.kind]
+    learner = D.make_learner(TINY_NET, 64, 1e-8, weights, temperature)
+    kl, agree = map(float, learner.evaluate(params, data, rows, weight))
+    np.testing.assert_allclose(kl, (w * per_sample).sum() / w.sum(), rtol=1e-4)
+    plain, plain_agree = map(float, D.make_learner(TINY_NET, 64).evaluate(params, data, rows, weight))
+    np.testing.assert_allclose(plain, np.asarray(D.kl_divergence(jnp.asarray(data.probs), q_logits)).mean(), rtol=1e-4)
+    assert plain_agree == agree  # the argmax agreement is neither weighted nor sharpened
+    with pytest.raises(ValueError, match="kind_weights"):
+        CFG.replace(kind_weights=(1.0, 0.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="teacher_temperature"):
+        CFG.replace(teacher_temperature=0.0)
+    assert D.parse_kind_weights(["goto_goal=2", "toggle=1.5"]) == (1.0, 1.5, 1.0, 2.0)  # KIND_NAMES order
+    for bad in (["goal=2"], ["toggle"], ["toggle=x"]):
+        with pytest.raises(ValueError, match="--kind-weights"):
+            D.parse_kind_weights(bad)
+
+
 # --- dataset collection --------------------------------------------------------------
 
 

@@ -125,6 +125,8 @@ class DistillConfig:
     dagger_epochs: int | None = None  # epochs per round (default: `epochs`)
     eval_batch: int = 4096
     room_counts: tuple[int, ...] | None = None  # None = the subtask worlds' default (2, 3, 4)
+    kind_weights: tuple[float, ...] = (1.0,) * NUM_KINDS  # KL weight per subtask kind (`KIND_NAMES` order)
+    teacher_temperature: float = 1.0  # < 1 sharpens the teachers' distributions towards their argmax
     seed: int = 42
 
     def __post_init__(self):
@@ -140,6 +142,11 @@ class DistillConfig:
             raise ValueError(f"heldout must be in [0, 1), got {self.heldout}")
         if not 0.0 < self.lr_decay <= 1.0:
             raise ValueError(f"lr_decay must be in (0, 1], got {self.lr_decay}")
+        if not self.teacher_temperature > 0:
+            raise ValueError(f"teacher_temperature must be positive, got {self.teacher_temperature}")
+        if len(self.kind_weights) != NUM_KINDS or not all(w > 0 for w in self.kind_weights):
+            raise ValueError(f"kind_weights must be {NUM_KINDS} positive numbers ({', '.join(KIND_NAMES)}), "
+                             f"got {self.kind_weights}")  # fmt: skip
         self.world()  # validates room_counts
 
     def world(self) -> jaxgrid.EnvParams:
@@ -389,6 +396,13 @@ def kl_divergence(teacher_probs: jax.Array, learner_logits: jax.Array) -> jax.Ar
     return jnp.sum(jax.scipy.special.xlogy(teacher_probs, teacher_probs) - teacher_probs * log_q, axis=-1)
 
 
+def sharpen(probs: jax.Array, temperature: float) -> jax.Array:
+    """softmax(log p / T): the teacher's distribution at temperature T, same argmax (T = 1: p itself)."""
+    if temperature == 1.0:
+        return probs
+    return jax.nn.softmax(jnp.log(jnp.maximum(probs, 1e-30)) / temperature, axis=-1)
+
+
 def epoch_lr(cfg: DistillConfig, epoch: int) -> float:
     """The learning rate of epoch 1, 2, ...: lr x lr_decay per finished epoch (PyTorch's ExponentialLR)."""
     return cfg.lr * cfg.lr_decay ** (epoch - 1)
@@ -418,7 +432,7 @@ class Learner:
         n_train // batch_size minibatches (the incomplete last one dropped) are gathered from
         the device dataset inside a `fori_loop`, each one Adam step at learning rate `lr`.
     evaluate(params, data, rows (n_b, b), weight (n_b, b)) -> (mean KL, mean agreement) over
-        the weighted rows (weight 0 = padding).
+        the weighted rows (weight 0 = padding); the KL also weighted by kind as in training.
     """
 
     tx: optax.GradientTransformation
@@ -427,8 +441,14 @@ class Learner:
 
 
 @functools.lru_cache(maxsize=None)
-def make_learner(network: NetworkConfig, batch_size: int, adam_eps: float = 1e-8) -> Learner:
+def make_learner(
+    network: NetworkConfig, batch_size: int, adam_eps: float = 1e-8, kind_weights: tuple[float, ...] = (1.0,) * NUM_KINDS,
+    teacher_temperature: float = 1.0,
+) -> Learner:
     model = ActorCritic(network)
+    # the KL of a sample is weighted by its subtask kind (via its mission); each mean is
+    # normalised by its weights, so uniform weights give the plain mean
+    mission_weight = jnp.asarray(np.asarray(kind_weights, np.float32)[MISSION_KIND])
     # the learning rate is a state entry set on every call: the schedule lives on the host and
     # one compilation serves every dataset size class and epoch
     tx = optax.inject_hyperparams(optax.adam)(learning_rate=0.0, eps=adam_eps)
@@ -436,7 +456,9 @@ def make_learner(network: NetworkConfig, batch_size: int, adam_eps: float = 1e-8
     def loss_fn(params, batch: Dataset):
         logits = actor_logits(model, params, batch.obs, mission_table(model, params))
         agree = jnp.argmax(logits, axis=-1) == jnp.argmax(batch.probs, axis=-1)
-        return kl_divergence(batch.probs, logits).mean(), agree.mean()
+        w = mission_weight[batch.obs.mission_id]
+        target = sharpen(batch.probs, teacher_temperature)
+        return (w * kl_divergence(target, logits)).sum() / w.sum(), agree.mean()
 
     @functools.partial(jax.jit, donate_argnums=(0, 1))
     def train_epoch(params, opt_state, data: Dataset, train_rows, n_train, lr, key):
@@ -465,11 +487,12 @@ def make_learner(network: NetworkConfig, batch_size: int, adam_eps: float = 1e-8
             b = take(data, r)
             logits = actor_logits(model, params, b.obs, table)
             agree = jnp.argmax(logits, axis=-1) == jnp.argmax(b.probs, axis=-1)
-            return (totals[0] + (w * kl_divergence(b.probs, logits)).sum(), totals[1] + (w * agree).sum()), None
+            kw = w * mission_weight[b.obs.mission_id]
+            kl = (kw * kl_divergence(sharpen(b.probs, teacher_temperature), logits)).sum()
+            return (totals[0] + kl, totals[1] + (w * agree).sum(), totals[2] + kw.sum()), None
 
-        (loss, agree), _ = jax.lax.scan(batch, (0.0, 0.0), (rows, weight))
-        n = jnp.maximum(weight.sum(), 1.0)
-        return loss / n, agree / n
+        (loss, agree, kl_weight), _ = jax.lax.scan(batch, (0.0, 0.0, 0.0), (rows, weight))
+        return loss / jnp.maximum(kl_weight, 1e-12), agree / jnp.maximum(weight.sum(), 1.0)
 
     return Learner(tx, train_epoch, evaluate)
 
@@ -527,7 +550,7 @@ def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, rou
     steps = train_rows.size // cfg.batch_size
     if steps == 0:
         raise ValueError(f"the training split has {train_rows.size} samples, fewer than one batch of {cfg.batch_size}")
-    learner = make_learner(run.network, cfg.batch_size, cfg.adam_eps)
+    learner = make_learner(run.network, cfg.batch_size, cfg.adam_eps, tuple(cfg.kind_weights), cfg.teacher_temperature)
     size = capacity(len(data))  # the data and the row list share one padded size: one compile per size class
     device_data = jax.device_put(jax.tree.map(lambda x: pad_rows(x, size), data))
     train_dev = jnp.asarray(pad_rows(train_rows.astype(np.int32), size))
@@ -645,8 +668,8 @@ def distill(
 
         params = init_params(jax.random.fold_in(jax.random.key(cfg.seed), 1), teachers.network)[1]
     run = Run(out, cfg, teachers.network, dict(teachers=list(teachers.paths), init_from=init_from), log)
-    for kind, path in zip(KIND_NAMES, teachers.paths):
-        log(f"[distill] teacher {kind}: {path}")
+    for kind, path, w in zip(KIND_NAMES, teachers.paths, cfg.kind_weights):
+        log(f"[distill] teacher {kind}: {path}" + (f" (KL weight {w:g})" if w != 1.0 else ""))
     key = jax.random.key(cfg.seed)
     k_collect, k_split, k_fit, k_dagger = jax.random.split(key, 4)
 
@@ -741,11 +764,30 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--heldout", type=float, default=d.heldout, help=f"fraction of episodes held out (default {d.heldout})")
     p.add_argument("--successful-only", action="store_true", help="keep only the teachers' successful episodes (the original's filter)")
     p.add_argument("--num-envs", type=int, default=d.num_envs, help=f"envs per subtask kind run side by side (default {d.num_envs})")
+    p.add_argument("--kind-weights", nargs="+", default=None, metavar="KIND=W",
+                   help="weight of each subtask kind's KL, e.g. goto_goal=2 (default 1 for every kind)")
+    p.add_argument("--teacher-temperature", type=float, default=d.teacher_temperature,
+                   help="train on the teachers' distributions at this temperature (< 1 sharpens towards their greedy "
+                        "action, which is what the greedy evaluation runs; default 1, the plain KL)")
     p.add_argument("--rooms", default=None, help="room counts, e.g. 1 or 2,3,4 (default: the subtask worlds')")
     p.add_argument("--seed", type=int, default=d.seed, help=f"data, split and init seed (default {d.seed})")
     p.add_argument("--out", default=None, help="run directory (default runs/distill[-ppo]-s<seed>)")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the summary here")
     return p.parse_args(argv)
+
+
+def parse_kind_weights(items: list[str] | None) -> tuple[float, ...]:
+    """["goto_goal=2", ...] -> one weight per kind in `KIND_NAMES` order (1 where not given)."""
+    weights = dict.fromkeys(KIND_NAMES, 1.0)
+    for item in items or []:
+        name, sep, value = item.partition("=")
+        if name not in weights or not sep:
+            raise ValueError(f"--kind-weights expects KIND=W with KIND one of {', '.join(KIND_NAMES)}, got {item!r}")
+        try:
+            weights[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--kind-weights {item!r}: {value!r} is not a number") from None
+    return tuple(weights.values())
 
 
 def config_from_args(args) -> DistillConfig:
@@ -754,7 +796,8 @@ def config_from_args(args) -> DistillConfig:
         episodes=args.episodes, num_envs=args.num_envs, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         lr_decay=args.lr_decay, heldout=args.heldout, successful_only=args.successful_only,
         dagger_rounds=args.rounds if args.dagger else 0, dagger_episodes=args.dagger_episodes,
-        dagger_epochs=args.dagger_epochs, room_counts=rooms, seed=args.seed,
+        dagger_epochs=args.dagger_epochs, room_counts=rooms, kind_weights=parse_kind_weights(args.kind_weights),
+        teacher_temperature=args.teacher_temperature, seed=args.seed,
     )  # fmt: skip
 
 
