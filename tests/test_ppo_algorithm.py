@@ -1,13 +1,15 @@
 """The PPO pieces against plain NumPy references written from SB3's code: GAE with truncation
-bootstrapping, the clipped losses, the learning-rate schedule, the running episode buffer."""
+bootstrapping, the clipped losses, the learning-rate schedule, the running episode buffer,
+and the minibatch shuffle."""
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from train.ppo import PPOConfig, _push_recent, gae, learning_rate, ppo_loss
+from train.ppo import PPOConfig, _push_recent, gae, learning_rate, ppo_loss, shuffled_indices
 
 CFG = PPOConfig()
 
@@ -88,3 +90,26 @@ def test_recent_episode_buffer_keeps_the_newest_in_order():
     assert int(count) == 5 and buf.tolist() == [3, 4, 5, 6, 7]
     buf, count = _push_recent(buf, count, jnp.array([8.0]), jnp.array([False]))
     assert int(count) == 5 and buf.tolist() == [3, 4, 5, 6, 7]
+
+
+@pytest.mark.parametrize("n", [1, 7, 16384, 3000])
+def test_shuffled_indices_is_a_permutation(n):
+    keys = jax.random.split(jax.random.key(0), 3)
+    perms = np.asarray(jax.vmap(lambda k: shuffled_indices(k, n))(keys))
+    assert perms.dtype == np.int32
+    for p in perms:
+        np.testing.assert_array_equal(np.sort(p), np.arange(n))
+    if n > 7:
+        assert not np.array_equal(perms[0], perms[1])
+        # no trace of the input order: the rank correlation with the index is near 0
+        assert abs(np.corrcoef(perms[0], np.arange(n))[0, 1]) < 0.1
+
+
+def test_shuffled_indices_is_uniform_over_small_permutations():
+    """All 4! orders of 4 items are equally likely (chi-square over 24k draws)."""
+    perms = np.asarray(jax.vmap(lambda k: shuffled_indices(k, 4))(jax.random.split(jax.random.key(1), 24_000)))
+    codes = perms @ np.array([64, 16, 4, 1])
+    counts = np.unique(codes, return_counts=True)[1]
+    assert counts.size == 24
+    chi2 = ((counts - 1000.0) ** 2 / 1000.0).sum()
+    assert chi2 < 49.7  # the 0.999 quantile of chi-square with 23 degrees of freedom

@@ -88,6 +88,18 @@ def test_image_encoder_matches_a_native_convolution(net, obs6):
 
     chex.assert_shape(got, (6, 64))
     np.testing.assert_allclose(got, reference(params["image"], image), atol=1e-5)
+    # the gradient too (the first layer's hand-written backward on the uint8 image, autodiff above it),
+    # and the same numbers from a float image in [0, 1]
+    w = jax.random.normal(jax.random.key(5), (6, 64))
+    encode = lambda p, im: model.apply({"params": {**params, "image": p}}, im, method=lambda m, im: m.image(im))  # noqa: E731
+    grads = [
+        jax.jit(jax.grad(lambda p, im: (jnp.tanh(f(p, im)) * w).sum()))(params["image"], image)
+        for f in (encode, reference)
+    ]
+    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4)
+    float_image = jax.jit(encode)(params["image"], image.astype(jnp.float32))  # input_scale applies to floats as well
+    np.testing.assert_allclose(float_image, got, atol=1e-5)
 
 
 def hidden_matmul_rows(fn, *args, features: int = 128):

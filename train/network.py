@@ -251,6 +251,65 @@ def _shift_matrix(width: int) -> np.ndarray:
     return s
 
 
+def _band(kernel: jax.Array, width: int) -> jax.Array:
+    """The (2, 2, C, O) kernel laid out along a row: a banded (2 * W * C, (W - 1) * O) matrix."""
+    c, o = kernel.shape[2:]
+    return jnp.einsum("abco,bvw->avcwo", kernel, _shift_matrix(width)).reshape(2 * width * c, (width - 1) * o)
+
+
+def _row_pairs(x: jax.Array) -> jax.Array:
+    """(B, H, W, C) -> (B, H - 1, 2 W C): each row next to the row below it."""
+    b, h, w, c = x.shape
+    rows = x.reshape(b, h, w * c)
+    return jnp.concatenate([rows[:, :-1], rows[:, 1:]], axis=-1)
+
+
+def _frame_band(kernel: jax.Array, frames: int, width: int) -> jax.Array:
+    """`_band` for row pairs laid out (frame, row, position, channel): (F * 2 * W * C, (W - 1) * O)."""
+    _, _, fc, o = kernel.shape
+    k = kernel.reshape(2, 2, frames, fc // frames, o)
+    return jnp.einsum("abfco,bvw->favcwo", k, _shift_matrix(width)).reshape(frames * 2 * width * (fc // frames), -1)
+
+
+def _frame_pairs(image: jax.Array) -> jax.Array:
+    """(B, F, H, W, C) -> (B, H - 1, F * 2 * W * C): rows y and y + 1 of every frame, no transpose
+    (for each frame the two rows are one contiguous slice of the observation)."""
+    b, f, h, w, c = image.shape
+    return jnp.stack([image[:, :, y : y + 2] for y in range(h - 1)], axis=1).reshape(b, h - 1, f * 2 * w * c)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def frame_stack_conv2x2(image: jax.Array, kernel: jax.Array, scale: float) -> jax.Array:
+    """The banded 2x2 convolution of the integer frame stack (B, F, H, W, C) whose values
+    stand for value x `scale`, with the F x C channels of `Conv2x2` (oldest frame first).
+
+    For the first layer, whose input is the uint8 observation: the row pairs are taken
+    straight from the stacked frames (the kernel, not the image, is rearranged) and stay
+    uint8 (a quarter of the float32 bytes; converted inside the matmul); the scale is applied
+    to the small output. The backward computes the kernel gradient only (the image has
+    none), as pairs^T @ dy with the transpose on the narrow uint8 operand. On XLA:CPU, where
+    this layer is bound by memory traffic, that is ~35% faster than autodiff of the float form."""
+    b, f, h, w, c = image.shape
+    out = (_frame_pairs(image).astype(jnp.float32) @ _frame_band(kernel, f, w)) * scale
+    return out.reshape(b, h - 1, w - 1, kernel.shape[-1])
+
+
+def _frame_conv_fwd(image, kernel, scale):
+    return frame_stack_conv2x2(image, kernel, scale), image
+
+
+def _frame_conv_bwd(scale, image, dy):
+    b, f, h, w, c = image.shape
+    o = dy.shape[-1]
+    pairs_t = _frame_pairs(image).reshape(b * (h - 1), -1).T.astype(jnp.float32)
+    d_band = pairs_t @ (dy.reshape(b * (h - 1), (w - 1) * o) * scale)
+    d_kernel = jnp.einsum("favcwo,bvw->abfco", d_band.reshape(f, 2, w, c, w - 1, o), _shift_matrix(w))
+    return np.zeros(image.shape, jax.dtypes.float0), d_kernel.reshape(2, 2, f * c, o)
+
+
+frame_stack_conv2x2.defvjp(_frame_conv_fwd, _frame_conv_bwd)
+
+
 class Conv2x2(nn.Module):
     """A 2x2, stride-1, VALID convolution computed as one matmul per pair of input rows.
 
@@ -260,19 +319,26 @@ class Conv2x2(nn.Module):
     gradient inside a `scan` (the minibatch loop) is ~15x slower; and why not im2col: the
     row form reads contiguous (W * C)-wide slices instead of C-wide ones, ~25% faster for the
     whole encoder here despite its extra zero multiplies (3.5x for the 7-wide first layer).
+    Input: (B, H, W, C) floats, or the integer frame stack (B, F, H, W, C') whose channels
+    are the F x C' (oldest frame first), read as its values x `input_scale` (the observation,
+    through `frame_stack_conv2x2`).
     """
 
     features: int
+    input_scale: float = 1.0
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        b, h, w, c = x.shape
+        frames = x.ndim == 5
+        b, h, w, c = (x.shape[0], *x.shape[2:4], x.shape[1] * x.shape[4]) if frames else x.shape
         kernel = self.param("kernel", nn.initializers.orthogonal(math.sqrt(2)), (2, 2, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        band = jnp.einsum("abco,bvw->avcwo", kernel, _shift_matrix(w)).reshape(2 * w * c, (w - 1) * self.features)
-        rows = x.reshape(b, h, w * c)
-        pairs = jnp.concatenate([rows[:, :-1], rows[:, 1:]], axis=-1)  # (b, h - 1, 2 w c)
-        return (pairs @ band).reshape(b, h - 1, w - 1, self.features) + bias
+        if frames:
+            if not jnp.issubdtype(x.dtype, jnp.integer):
+                raise TypeError(f"a frame-stack input must be integer (the observation), got {x.dtype}")
+            return frame_stack_conv2x2(x, kernel, self.input_scale) + bias
+        out = _row_pairs(x * self.input_scale) @ _band(kernel, w)
+        return out.reshape(b, h - 1, w - 1, self.features) + bias
 
 
 def max_pool_2x2(x: jax.Array) -> jax.Array:
@@ -290,9 +356,11 @@ class ImageEncoder(nn.Module):
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
-        b, f, w, h, c = image.shape
-        x = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(b, w, h, f * c).astype(jnp.float32) / 255.0
-        x = nn.relu(Conv2x2(self.features[0])(x))
+        if not jnp.issubdtype(image.dtype, jnp.integer):  # e.g. a float copy of the observation
+            b, f, w, h, c = image.shape
+            image = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(b, w, h, f * c)
+        x = nn.relu(Conv2x2(self.features[0], input_scale=1.0 / 255.0)(image))
+        b = x.shape[0]
         x = max_pool_2x2(x)
         x = nn.relu(Conv2x2(self.features[1])(x))
         x = nn.relu(Conv2x2(self.features[2])(x))

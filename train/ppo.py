@@ -202,6 +202,27 @@ def learning_rate(hp, update, num_updates: int):
     return hp.lr_init + (hp.lr_final - hp.lr_init) * frac
 
 
+def shuffled_indices(key: jax.Array, n: int, rounds: int = 2) -> jax.Array:
+    """A random permutation of arange(n) (int32), for the minibatch shuffle.
+
+    `jax.random.permutation` sorts (random key, index) pairs, and XLA:CPU sorts two operands
+    with a comparator call per comparison (~8 ms for 16k, per epoch and device). Here each
+    index sits in the low bits of one random uint32 and a single-operand sort, a native fast
+    path, orders them (~0.9 ms). Equal random high bits keep their index order; each further
+    round reshuffles with fresh bits, so a pair keeps a tie's order only if it ties in every
+    round (about 2^-36 per pair for n = 16k and two rounds)."""
+    bits = max(int(n - 1).bit_length(), 1)
+    if bits > 24:  # keep at least 8 random bits per round
+        return jax.random.permutation(key, n).astype(jnp.int32)
+    low = jnp.uint32((1 << bits) - 1)
+    index = jnp.arange(n, dtype=jnp.uint32)
+    perm = index
+    for k in jax.random.split(key, rounds):
+        order = jnp.sort((jax.random.bits(k, (n,), jnp.uint32) & ~low) | index) & low
+        perm = perm[order]
+    return perm.astype(jnp.int32)
+
+
 def gae(reward, value, terminated, truncated, boot_value, last_value, gamma: float, lam: float):
     """Generalised advantage estimation over a (T, N) rollout, SB3's recursion.
 
@@ -461,7 +482,7 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
             return (params, opt_state), dict(aux, total_loss=total, grad_norm=optax.global_norm(grads))
 
         def epoch(carry, key):
-            perm = jax.random.permutation(key, cfg.batch_size)
+            perm = shuffled_indices(key, cfg.batch_size)
             shuffled = jax.tree.map(
                 lambda x: constrain(
                     x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size) + x.shape[1:]), P(None, "data")
