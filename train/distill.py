@@ -13,6 +13,10 @@ exponential decay (lr 3e-3 x 0.99 per epoch, batch 256, 500 epochs: SPEC Part B 
 (3) `--dagger`: `--rounds` times, the current learner plays fresh episodes, every state it
 visits is labelled with the teacher of that episode's subtask, the samples join the
 dataset and the learner is trained again (warm start, fresh optimiser and schedule).
+Two knobs beyond the original, off by default: `--kind-weights goto_goal=2 ...` weights each
+sample's KL by its subtask kind, and `--teacher-temperature T` trains on the teachers'
+distributions at temperature T (< 1 sharpens them towards the greedy action that is
+evaluated). Neither lifted the committed learner (checkpoints/README.md).
 
 How the teachers are run: episodes are laid out as (kind, env) blocks, block k holding
 `num_envs` episodes of subtask kind k (`KIND_NAMES` order, the index `MISSION_KIND` gives a

@@ -17,7 +17,7 @@ short, but gamma = 0.81 and lambda = 0.945 give an effective GAE horizon of ~4 s
 ((gamma lambda)^16 = 0.014), so 16-step segments with a bootstrapped tail lose almost
 nothing. Each epoch uses 4 minibatches of 4,096 instead of 64 of 256: on this CPU a
 gradient step costs about the same per sample from 1k samples up, but the mission GRU
-(all 55 missions for `all`, fwd + bwd ~9 ms) is paid once per step, so 16 minibatches
+(all 55 missions for `all`, fwd + bwd ~5 ms over their prefix tree) is paid once per step, so 16 minibatches
 measured ~25% slower for `all` and no faster for one-mission tasks; the price is 16
 instead of 256 Adam steps per update, which `--minibatches` / `--lr-init` can trade back.
 
