@@ -287,8 +287,10 @@ def frame_stack_conv2x2(image: jax.Array, kernel: jax.Array, scale: float) -> ja
     straight from the stacked frames (the kernel, not the image, is rearranged) and stay
     uint8 (a quarter of the float32 bytes; converted inside the matmul); the scale is applied
     to the small output. The backward computes the kernel gradient only (the image has
-    none), as pairs^T @ dy with the transpose on the narrow uint8 operand. On XLA:CPU, where
-    this layer is bound by memory traffic, that is ~35% faster than autodiff of the float form."""
+    none), as pairs^T @ dy with the transpose on the narrow uint8 operand. On XLA:CPU this
+    layer is bound by memory traffic, and in the PPO update's profile the float form's image
+    transpose, row pairs and their f32 transpose for the kernel gradient cost more than its
+    matmuls (README, Throughput)."""
     b, f, h, w, c = image.shape
     out = (_frame_pairs(image).astype(jnp.float32) @ _frame_band(kernel, f, w)) * scale
     return out.reshape(b, h - 1, w - 1, kernel.shape[-1])
