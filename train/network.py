@@ -363,10 +363,9 @@ class ImageEncoder(nn.Module):
             image = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(b, w, h, f * c)
         # relu and max commute: pooling first applies the relu to a quarter of the values
         x = nn.relu(max_pool_2x2(Conv2x2(self.features[0], input_scale=1.0 / 255.0)(image)))
-        b = x.shape[0]
         x = nn.relu(Conv2x2(self.features[1])(x))
         x = nn.relu(Conv2x2(self.features[2])(x))
-        return x.reshape(b, -1)
+        return x.reshape(x.shape[0], -1)
 
 
 class MLP(nn.Module):
