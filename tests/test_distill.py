@@ -208,6 +208,35 @@ def test_successful_only_keeps_the_successful_episodes(teachers):
     assert stats["env_steps"] >= len(data)
 
 
+def test_kind_episode_factors_collect_that_many_episodes_of_each_kind(teachers, dataset):
+    """Per-kind factors change how many episodes of each kind are played and kept, and only that:
+    the blocks stay 4 x num_envs wide and each kind's episodes are the first n of the same layouts."""
+    factors = (2.0, 0.5, 1.0, 1.5)  # KIND_NAMES order
+    cfg = CFG.replace(kind_episode_factors=factors)
+    assert cfg.kind_episodes(CFG.episodes) == (16, 4, 8, 12)
+    data, stats = D.collect(cfg, teachers, jax.random.key(0), CFG.episodes)
+    kinds = data.kind
+    for k, kind in enumerate(KIND_NAMES):
+        n = cfg.kind_episodes(CFG.episodes)[k]
+        assert stats[kind]["episodes"] == n
+        assert np.unique(data.episode[kinds == k]).size == n
+        assert stats[kind]["samples"] == int((kinds == k).sum())
+    assert stats["env_steps"] == len(data)
+    # the first chunk holds the same layouts as the plain run: a kind's first episodes are identical
+    plain, _ = dataset
+    k = KIND_NAMES.index("toggle")  # factor 0.5: its 4 episodes are the plain run's first 4
+    ep_plain = np.unique(plain.episode[plain.kind == k])[:4]
+    ep_new = np.unique(data.episode[kinds == k])
+    np.testing.assert_array_equal(
+        plain.obs.image[np.isin(plain.episode, ep_plain)], data.obs.image[np.isin(data.episode, ep_new)]
+    )
+    with pytest.raises(ValueError, match="kind_episode_factors"):
+        CFG.replace(kind_episode_factors=(1.0, 1.0, 0.0, 1.0))
+    assert D.parse_kind_weights(["pickup=3"], "--kind-episode-factors") == (1.0, 1.0, 3.0, 1.0)
+    with pytest.raises(ValueError, match="--kind-episode-factors"):
+        D.parse_kind_weights(["pick=3"], "--kind-episode-factors")
+
+
 # --- learning ------------------------------------------------------------------------
 
 

@@ -13,10 +13,13 @@ exponential decay (lr 3e-3 x 0.99 per epoch, batch 256, 500 epochs: SPEC Part B 
 (3) `--dagger`: `--rounds` times, the current learner plays fresh episodes, every state it
 visits is labelled with the teacher of that episode's subtask, the samples join the
 dataset and the learner is trained again (warm start, fresh optimiser and schedule).
-Two knobs beyond the original, off by default: `--kind-weights goto_goal=2 ...` weights each
-sample's KL by its subtask kind, and `--teacher-temperature T` trains on the teachers'
-distributions at temperature T (< 1 sharpens them towards the greedy action that is
-evaluated). Neither lifted the committed learner (checkpoints/README.md).
+Knobs beyond the original, off by default: `--kind-weights goto_goal=2 ...` weights each
+sample's KL by its subtask kind; `--kind-episode-factors goto_goal=3 ...` collects that
+many times more episodes of a kind (new layouts, where a weight repeats the same samples:
+the learner overfits its training episodes, held-out KL ~2x the training KL); and
+`--teacher-temperature T` trains on the teachers' distributions at temperature T (< 1
+sharpens them towards the greedy action that is evaluated). checkpoints/README.md says
+which of them the committed learner used.
 
 How the teachers are run: episodes are laid out as (kind, env) blocks, block k holding
 `num_envs` episodes of subtask kind k (`KIND_NAMES` order, the index `MISSION_KIND` gives a
@@ -24,7 +27,8 @@ mission). The four teachers share one architecture, so their parameters are stac
 leading kind axis and one `vmap` over that axis runs teacher k on block k only: one network
 forward per env step, not four. The layouts are drawn in the "all" world and sorted into
 the blocks by their mission's kind (see `draw_layouts`), so equal episode counts per kind
-are the "all" mix, stratified.
+are the "all" mix, stratified (with unequal factors, a kind's block drops its episodes past
+its count, so every chunk keeps one compiled shape).
 
 Which episodes are kept: all of them by default; `--successful-only` applies the
 original's filter (episodes with reward > 0). Why all: the learner is trained on full
@@ -130,6 +134,9 @@ class DistillConfig:
     eval_batch: int = 4096
     room_counts: tuple[int, ...] | None = None  # None = the subtask worlds' default (2, 3, 4)
     kind_weights: tuple[float, ...] = (1.0,) * NUM_KINDS  # KL weight per subtask kind (`KIND_NAMES` order)
+    # episodes of each kind = factor x `episodes` (teacher data) or x `dagger_episodes` (rounds): more
+    # distinct episodes of a kind, where a KL weight only repeats the same ones (`KIND_NAMES` order)
+    kind_episode_factors: tuple[float, ...] = (1.0,) * NUM_KINDS
     teacher_temperature: float = 1.0  # < 1 sharpens the teachers' distributions towards their argmax
     seed: int = 42
 
@@ -151,6 +158,9 @@ class DistillConfig:
         if len(self.kind_weights) != NUM_KINDS or not all(w > 0 for w in self.kind_weights):
             raise ValueError(f"kind_weights must be {NUM_KINDS} positive numbers ({', '.join(KIND_NAMES)}), "
                              f"got {self.kind_weights}")  # fmt: skip
+        if len(self.kind_episode_factors) != NUM_KINDS or not all(f > 0 for f in self.kind_episode_factors):
+            raise ValueError(f"kind_episode_factors must be {NUM_KINDS} positive numbers ({', '.join(KIND_NAMES)}), "
+                             f"got {self.kind_episode_factors}")  # fmt: skip
         self.world()  # validates room_counts
 
     def world(self) -> jaxgrid.EnvParams:
@@ -158,6 +168,10 @@ class DistillConfig:
         ends the episode), in which every episode is drawn and stepped."""
         overrides = {} if self.room_counts is None else {"room_counts": tuple(self.room_counts)}
         return jaxgrid.params_for_task("all", **overrides)
+
+    def kind_episodes(self, episodes: int) -> tuple[int, ...]:
+        """Episodes per kind (`KIND_NAMES` order) for a base count of `episodes` per kind."""
+        return tuple(max(1, round(episodes * f)) for f in self.kind_episode_factors)
 
     def replace(self, **changes) -> DistillConfig:
         return dataclasses.replace(self, **changes)
@@ -331,7 +345,7 @@ def collect(
     cfg: DistillConfig, teachers: Teachers, key: jax.Array, episodes: int, learner_params=None,
     successful_only: bool | None = None, first_episode: int = 0,
 ) -> tuple[Dataset, dict]:  # fmt: skip
-    """`episodes` fresh episodes per subtask kind, labelled by their kind's teacher.
+    """Fresh episodes, `cfg.kind_episodes(episodes)` of each subtask kind, labelled by their kind's teacher.
 
     With `learner_params` the learner acts (greedily) instead of the teacher: DAgger. Returns
     the samples (host NumPy, grouped by episode in time order, episodes numbered from
@@ -339,19 +353,20 @@ def collect(
     the acting policy, plus "env_steps" and "wall_s"."""
     successful_only = cfg.successful_only if successful_only is None else successful_only
     run = _rollout_fn(teachers.network, cfg.world(), learner_params is not None)
-    b = min(cfg.num_envs, episodes)
+    per_kind = np.asarray(cfg.kind_episodes(episodes))
+    b = min(cfg.num_envs, int(per_kind.max()))
     parts, rewards, env_steps = [], [[] for _ in KIND_NAMES], 0
     t0 = time.perf_counter()
     next_episode = first_episode
-    for c in range(math.ceil(episodes / b)):
+    for c in range(math.ceil(per_kind.max() / b)):
         states, obs = draw_layouts(cfg, jax.random.fold_in(key, c), b)
         out = jax.device_get(run(teachers.params, learner_params, states, obs))
-        n_valid = min(b, episodes - c * b)
-        keep = np.zeros((NUM_KINDS, b), bool)
-        keep[:, :n_valid] = True
+        # every block runs b envs (one compiled shape); a kind that already has its count drops the rest
+        n_valid = np.clip(per_kind - c * b, 0, b)
+        keep = np.arange(b)[None, :] < n_valid[:, None]
         for k in range(NUM_KINDS):
-            rewards[k].append(out["reward"][k, :n_valid])
-        env_steps += int(out["active"][:, :, :n_valid].sum())
+            rewards[k].append(out["reward"][k, : n_valid[k]])
+        env_steps += int((out["active"] & keep[None]).sum())
         if successful_only:
             keep &= out["reward"] > 0
         # (T, K, B, ...) -> (K, B, T, ...): samples grouped by episode, in time order
@@ -770,6 +785,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--num-envs", type=int, default=d.num_envs, help=f"envs per subtask kind run side by side (default {d.num_envs})")
     p.add_argument("--kind-weights", nargs="+", default=None, metavar="KIND=W",
                    help="weight of each subtask kind's KL, e.g. goto_goal=2 (default 1 for every kind)")
+    p.add_argument("--kind-episode-factors", nargs="+", default=None, metavar="KIND=F",
+                   help="collect F times --episodes (and --dagger-episodes) episodes of KIND, e.g. goto_goal=3 "
+                        "(default 1 for every kind)")
     p.add_argument("--teacher-temperature", type=float, default=d.teacher_temperature,
                    help="train on the teachers' distributions at this temperature (< 1 sharpens towards their greedy "
                         "action, which is what the greedy evaluation runs; default 1, the plain KL)")
@@ -780,17 +798,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def parse_kind_weights(items: list[str] | None) -> tuple[float, ...]:
-    """["goto_goal=2", ...] -> one weight per kind in `KIND_NAMES` order (1 where not given)."""
+def parse_kind_weights(items: list[str] | None, option: str = "--kind-weights") -> tuple[float, ...]:
+    """["goto_goal=2", ...] -> one number per kind in `KIND_NAMES` order (1 where not given);
+    `option` names the flag in errors."""
     weights = dict.fromkeys(KIND_NAMES, 1.0)
     for item in items or []:
         name, sep, value = item.partition("=")
         if name not in weights or not sep:
-            raise ValueError(f"--kind-weights expects KIND=W with KIND one of {', '.join(KIND_NAMES)}, got {item!r}")
+            raise ValueError(f"{option} expects KIND=X with KIND one of {', '.join(KIND_NAMES)}, got {item!r}")
         try:
             weights[name] = float(value)
         except ValueError:
-            raise ValueError(f"--kind-weights {item!r}: {value!r} is not a number") from None
+            raise ValueError(f"{option} {item!r}: {value!r} is not a number") from None
     return tuple(weights.values())
 
 
@@ -801,6 +820,7 @@ def config_from_args(args) -> DistillConfig:
         lr_decay=args.lr_decay, heldout=args.heldout, successful_only=args.successful_only,
         dagger_rounds=args.rounds if args.dagger else 0, dagger_episodes=args.dagger_episodes,
         dagger_epochs=args.dagger_epochs, room_counts=rooms, kind_weights=parse_kind_weights(args.kind_weights),
+        kind_episode_factors=parse_kind_weights(args.kind_episode_factors, "--kind-episode-factors"),
         teacher_temperature=args.teacher_temperature, seed=args.seed,
     )  # fmt: skip
 
