@@ -210,7 +210,7 @@ def test_successful_only_keeps_the_successful_episodes(teachers):
 
 def test_kind_episode_factors_collect_that_many_episodes_of_each_kind(teachers, dataset):
     """Per-kind factors change how many episodes of each kind are played and kept, and only that:
-    the blocks stay 4 x num_envs wide and each kind's episodes are the first n of the same layouts."""
+    a kind's episodes are the first n of the layouts a plain run draws."""
     factors = (2.0, 0.5, 1.0, 1.5)  # KIND_NAMES order
     cfg = CFG.replace(kind_episode_factors=factors)
     assert cfg.kind_episodes(CFG.episodes) == (16, 4, 8, 12)

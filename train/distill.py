@@ -155,12 +155,10 @@ class DistillConfig:
             raise ValueError(f"lr_decay must be in (0, 1], got {self.lr_decay}")
         if not self.teacher_temperature > 0:
             raise ValueError(f"teacher_temperature must be positive, got {self.teacher_temperature}")
-        if len(self.kind_weights) != NUM_KINDS or not all(w > 0 for w in self.kind_weights):
-            raise ValueError(f"kind_weights must be {NUM_KINDS} positive numbers ({', '.join(KIND_NAMES)}), "
-                             f"got {self.kind_weights}")  # fmt: skip
-        if len(self.kind_episode_factors) != NUM_KINDS or not all(f > 0 for f in self.kind_episode_factors):
-            raise ValueError(f"kind_episode_factors must be {NUM_KINDS} positive numbers ({', '.join(KIND_NAMES)}), "
-                             f"got {self.kind_episode_factors}")  # fmt: skip
+        for name in ("kind_weights", "kind_episode_factors"):
+            values = getattr(self, name)
+            if len(values) != NUM_KINDS or not all(v > 0 for v in values):
+                raise ValueError(f"{name} must be {NUM_KINDS} positive numbers ({', '.join(KIND_NAMES)}), got {values}")
         self.world()  # validates room_counts
 
     def world(self) -> jaxgrid.EnvParams:
