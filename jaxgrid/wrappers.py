@@ -53,13 +53,17 @@ def make_pool(key: jax.Array, params: EnvParams, size: int) -> LayoutPool:
     return LayoutPool(states=states, obs=obs, cursor=jnp.int32(0))
 
 
-@partial(jax.jit, static_argnames=("params", "count"))
-def refresh_pool(key: jax.Array, pool: LayoutPool, params: EnvParams, count: int) -> LayoutPool:
-    """Regenerate `count` consecutive fresh rows (cyclically) starting at the cursor."""
+@partial(jax.jit, static_argnames=("params", "count", "spread"))
+def refresh_pool(key: jax.Array, pool: LayoutPool, params: EnvParams, count: int, spread=None) -> LayoutPool:
+    """Regenerate `count` consecutive fresh rows (cyclically) starting at the cursor.
+
+    `spread`, if given, is applied to the (count,) generator keys, e.g. a sharding constraint
+    that splits the generation over devices (the rows are the same either way)."""
     size = pool.fresh_rows
     if not 0 < count <= size:
         raise ValueError(f"refresh count must be in 1..{size} (the pool's fresh rows), got {count}")
-    states, obs = jax.vmap(reset, in_axes=(0, None))(jax.random.split(key, count), params)
+    keys = jax.random.split(key, count)
+    states, obs = jax.vmap(reset, in_axes=(0, None))(keys if spread is None else spread(keys), params)
     rows = (pool.cursor + jnp.arange(count)) % size
     put = lambda old, new: old.at[rows].set(new)  # noqa: E731
     return pool.replace(

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from train.ppo import PPOConfig, _push_recent, gae, learning_rate, ppo_loss, shuffled_indices
+from train.ppo import PPOConfig, _push_recent, gae, learning_rate, normalize_advantages, ppo_loss, shuffled_indices
 
 CFG = PPOConfig()
 
@@ -62,7 +62,8 @@ def test_ppo_loss_matches_sb3():
     log_prob, old_log_prob = rng.normal(size=b) * 0.1 - 1.5, rng.normal(size=b) * 0.1 - 1.5
     value, old_value = rng.normal(size=b), rng.normal(size=b)
     adv, ret, ent = rng.normal(size=b), rng.normal(size=b), rng.random(b) + 1
-    total, terms = ppo_loss(*(jnp.asarray(x) for x in (log_prob, ent, value, old_log_prob, old_value, adv, ret)), CFG)
+    normalized = normalize_advantages(jnp.asarray(adv), CFG)
+    total, terms = ppo_loss(*(jnp.asarray(x) for x in (log_prob, ent, value, old_log_prob, old_value, normalized, ret)), CFG)
     ratio = np.exp(log_prob - old_log_prob)
     a = (adv - adv.mean()) / (adv.std(ddof=1) + 1e-8)
     pg = -np.minimum(a * ratio, a * np.clip(ratio, 1 - CFG.clip_eps, 1 + CFG.clip_eps)).mean()
@@ -73,6 +74,16 @@ def test_ppo_loss_matches_sb3():
     assert float(terms["v_loss"]) == pytest.approx(v_loss, rel=1e-5)
     assert float(total) == pytest.approx(want, rel=1e-5)
     assert float(terms["clip_frac"]) == pytest.approx(np.mean(np.abs(ratio - 1) > CFG.clip_eps))
+
+
+def test_advantages_are_normalised_per_minibatch_row():
+    """`learn` normalises an epoch's (minibatches, size) advantages at once: each row on its own statistics."""
+    adv = np.random.default_rng(2).normal(size=(3, 50)) * np.array([[1.0], [5.0], [0.1]]) + np.array([[0.0], [2.0], [-1.0]])
+    got = np.asarray(normalize_advantages(jnp.asarray(adv, jnp.float32), CFG))
+    for row, want in zip(got, adv):
+        np.testing.assert_allclose(row, (want - want.mean()) / (want.std(ddof=1) + 1e-8), rtol=1e-4, atol=1e-5)
+    off = np.asarray(normalize_advantages(jnp.asarray(adv, jnp.float32), CFG.replace(normalize_advantage=False)))
+    np.testing.assert_allclose(off, adv, rtol=1e-6)
 
 
 def test_learning_rate_decays_linearly_from_init_to_final():

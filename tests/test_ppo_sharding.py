@@ -23,6 +23,9 @@ SCRIPT = textwrap.dedent(
     cfg = PPOConfig(task="goto_goal", room_counts=(1,), num_envs=64, num_steps=8, num_minibatches=2,
                     pool_size=128, pool_refresh=16, seed=3)
     one, two = make_update(cfg, make_mesh(1)), make_update(cfg, make_mesh(2))
+    # the pool is filled by the jitted refresh, whose layout generation is split over the mesh
+    pools = [jax.device_get(fns.init_runner(jax.random.key(0)).pool) for fns in (one, two)]
+    pool_equal = all(np.array_equal(x, y) for x, y in zip(*(jax.tree.leaves(p) for p in pools)))
     results = {}
     for name, fns in (("two", two), ("one", one)):
         start = one.init_runner(jax.random.key(0))  # the same pool and env batch for both (deterministic)
@@ -39,6 +42,7 @@ SCRIPT = textwrap.dedent(
     print(json.dumps(dict(
         spec_one=results["one_spec"], spec_two=results["two_spec"],
         params=diff(p1, p2), opt=diff(o1, o2),
+        pool_equal=pool_equal,
         env_equal=all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(e1), jax.tree.leaves(e2))),
         metrics={k: [float(m1[k][-1]), float(m2[k][-1])] for k in m1},
         moved=diff(p1, start_params),
@@ -57,6 +61,7 @@ def test_two_device_update_equals_one_device():
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     assert r["spec_two"] == ["P('data',)", 2, "P()"]  # envs split, params replicated
+    assert r["pool_equal"]  # the split layout generation makes the same layouts
     assert r["env_equal"]  # same actions, so the same trajectories, layouts and pool rows
     assert r["moved"] > 1e-3  # the two updates did change the parameters...
     assert r["params"] < 1e-4 and r["opt"] < 1e-4, r  # ...identically up to reduction order

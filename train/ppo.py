@@ -22,7 +22,10 @@ measured ~25% slower for `all` and no faster for one-mission tasks; the price is
 instead of 256 Adam steps per update, which `--minibatches` / `--lr-init` can trade back.
 
 Data parallel: `train` shards envs and minibatches over all devices (a 1-D mesh; params
-replicated). On a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=2 gives one device
+replicated). Per update the rollout is all-gathered once for the shuffle; each device then
+gathers only its own minibatch rows, an epoch's advantage statistics are two all-reduces,
+an Adam step is one (the gradients), and each device generates its share of the pool's
+fresh layouts. On a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=2 gives one device
 per core, which also lets XLA's single-threaded fusions run on both cores. Several hosts:
 `--coordinator HOST:PORT --num-processes N --process-id I` on every process
 (train/distributed.py); the mesh then spans every process's devices.
@@ -246,17 +249,26 @@ def gae(reward, value, terminated, truncated, boot_value, last_value, gamma: flo
     return advantages, advantages + value
 
 
-def ppo_loss(log_prob, entropy, value, old_log_prob, old_value, advantages, returns, hp):
+def normalize_advantages(advantages, hp):
+    """SB3's per-minibatch advantage normalisation over the last axis (unbiased std, as torch's),
+    or the advantages as they are when hp.normalize_advantage is off.
+
+    `learn` applies it to all of an epoch's minibatches at once, before their Adam steps: with
+    the minibatch sharded, its mean and std are all-reduces, and two per epoch cost much less
+    than two in every step (each is a rendezvous of the devices)."""
+    mean = advantages.mean(axis=-1, keepdims=True)
+    normalized = (advantages - mean) / (advantages.std(axis=-1, ddof=1, keepdims=True) + 1e-8)
+    return _select(hp.normalize_advantage, normalized, advantages)
+
+
+def ppo_loss(log_prob, entropy, value, old_log_prob, old_value, adv, returns, hp):
     """SB3's PPO loss on one minibatch -> (total, terms); `hp` is a Hyperparams or a PPOConfig.
 
-    Advantages normalised over the minibatch (unbiased std, as torch's; unless
-    hp.normalize_advantage is off); clipped surrogate;
+    `adv`: the minibatch's advantages after `normalize_advantages`. Clipped surrogate;
     the value prediction clipped to old_value +- clip_vf with the MSE on the clipped
     prediction only; entropy bonus. total = pg - ent_coef * entropy + vf_coef * v_loss.
     """
     ratio = jnp.exp(log_prob - old_log_prob)
-    normalized = (advantages - advantages.mean()) / (advantages.std(ddof=1) + 1e-8)
-    adv = _select(hp.normalize_advantage, normalized, advantages)
     pg_loss = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - hp.clip_eps, 1 + hp.clip_eps) * adv).mean()
     value_clipped = old_value + jnp.clip(value - old_value, -hp.clip_vf, hp.clip_vf)
     v_loss = jnp.square(returns - value_clipped).mean()
@@ -375,7 +387,9 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
     def refresh(key, pool):
         """Write `pool_refresh` fresh layouts into the pool; -> (key, pool). Called between updates."""
         key, k_pool = jax.random.split(key)
-        return key, W.refresh_pool(k_pool, pool, env_params, cfg.pool_refresh)
+        # each device generates its share of the layouts; the pool stays replicated
+        spread = None if mesh is None or cfg.pool_refresh % mesh.size else (lambda keys: constrain(keys, P("data")))
+        return key, W.refresh_pool(k_pool, pool, env_params, cfg.pool_refresh, spread)
 
     def init_runner(key, params=None, opt_state=None, update=0) -> Runner:
         """A runner with a full pool of fresh layouts and every env at an episode start (host side)."""
@@ -481,15 +495,19 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
             params = optax.apply_updates(params, updates)
             return (params, opt_state), dict(aux, total_loss=total, grad_norm=optax.global_norm(grads))
 
+        # the shuffle mixes all envs, so every device needs the whole rollout (one all-gather per
+        # update); with the permutation's indices sharded like the minibatches, each device then
+        # gathers only its own rows (sharding the gathered output instead gathers all, then slices)
+        batch = jax.tree.map(lambda x: constrain(x, P()), batch)
+
         def epoch(carry, key):
-            perm = shuffled_indices(key, cfg.batch_size)
-            shuffled = jax.tree.map(
-                lambda x: constrain(
-                    x[perm].reshape((cfg.num_minibatches, cfg.minibatch_size) + x.shape[1:]), P(None, "data")
-                ),
-                batch,
+            perm = constrain(
+                shuffled_indices(key, cfg.batch_size).reshape(cfg.num_minibatches, cfg.minibatch_size), P(None, "data")
             )
-            return jax.lax.scan(minibatch_step, carry, shuffled)
+            obs, action, log_prob, value, adv, ret = jax.tree.map(lambda x: constrain(x[perm], P(None, "data")), batch)
+            # every minibatch's advantages normalised here, not in the loss: see normalize_advantages
+            minibatches = (obs, action, log_prob, value, normalize_advantages(adv, hp), ret)
+            return jax.lax.scan(minibatch_step, carry, minibatches)
 
         key, k_epochs = jax.random.split(runner.key)
         (params, opt_state), losses = jax.lax.scan(
