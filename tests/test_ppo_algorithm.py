@@ -63,7 +63,8 @@ def test_ppo_loss_matches_sb3():
     value, old_value = rng.normal(size=b), rng.normal(size=b)
     adv, ret, ent = rng.normal(size=b), rng.normal(size=b), rng.random(b) + 1
     normalized = normalize_advantages(jnp.asarray(adv), CFG)
-    total, terms = ppo_loss(*(jnp.asarray(x) for x in (log_prob, ent, value, old_log_prob, old_value, normalized, ret)), CFG)
+    args = (jnp.asarray(x) for x in (log_prob, ent, value, old_log_prob, old_value, normalized, ret))
+    total, terms = ppo_loss(*args, CFG)
     ratio = np.exp(log_prob - old_log_prob)
     a = (adv - adv.mean()) / (adv.std(ddof=1) + 1e-8)
     pg = -np.minimum(a * ratio, a * np.clip(ratio, 1 - CFG.clip_eps, 1 + CFG.clip_eps)).mean()
@@ -78,7 +79,8 @@ def test_ppo_loss_matches_sb3():
 
 def test_advantages_are_normalised_per_minibatch_row():
     """`learn` normalises an epoch's (minibatches, size) advantages at once: each row on its own statistics."""
-    adv = np.random.default_rng(2).normal(size=(3, 50)) * np.array([[1.0], [5.0], [0.1]]) + np.array([[0.0], [2.0], [-1.0]])
+    scale, shift = np.array([[1.0], [5.0], [0.1]]), np.array([[0.0], [2.0], [-1.0]])
+    adv = np.random.default_rng(2).normal(size=(3, 50)) * scale + shift
     got = np.asarray(normalize_advantages(jnp.asarray(adv, jnp.float32), CFG))
     for row, want in zip(got, adv):
         np.testing.assert_allclose(row, (want - want.mean()) / (want.std(ddof=1) + 1e-8), rtol=1e-4, atol=1e-5)
