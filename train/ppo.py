@@ -254,8 +254,9 @@ def normalize_advantages(advantages, hp):
     or the advantages as they are when hp.normalize_advantage is off.
 
     `learn` applies it to all of an epoch's minibatches at once, before their Adam steps: with
-    the minibatch sharded, its mean and std are all-reduces, and two per epoch cost much less
-    than two in every step (each is a rendezvous of the devices)."""
+    the minibatch sharded, its mean and std are all-reduces, so this makes two per epoch
+    instead of two in every step (on 2 host CPU devices alone a change within the noise; the
+    fewer rendezvous matter where collectives are slow)."""
     mean = advantages.mean(axis=-1, keepdims=True)
     normalized = (advantages - mean) / (advantages.std(axis=-1, ddof=1, keepdims=True) + 1e-8)
     return _select(hp.normalize_advantage, normalized, advantages)
