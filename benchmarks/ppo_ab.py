@@ -15,15 +15,14 @@ training does (it re-executes itself with XLA_FLAGS set, as throughput.py's PPO 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import re
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
+import types
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,17 +36,15 @@ def load_ppo_at(ref: str, root: Path = ROOT):
     if proc.returncode != 0:
         raise ValueError(f"cannot read train/ppo.py at git ref {ref!r}: {proc.stderr.strip() or 'git failed'}")
     name = "ppo_at_" + re.sub(r"\W", "_", ref)
-    path = Path(tempfile.mkdtemp(prefix="ppo_ab_")) / f"{name}.py"
-    path.write_text(proc.stdout)
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
+    module = types.ModuleType(name)
+    module.__file__ = f"{ref}:train/ppo.py"
     sys.modules[name] = module  # dataclasses look their module up while the class is built
-    spec.loader.exec_module(module)
+    exec(compile(proc.stdout, module.__file__, "exec"), module.__dict__)
     return module
 
 
 def _prepare(ppo, task: str, num_envs: int, num_steps: int, num_devices: int, seed: int):
-    """[fns, rollout, learn, runner] compiled and warmed up (one untimed update)."""
+    """(fns, rollout, learn, runner): compiled and warmed up (one untimed update)."""
     import jax
 
     cfg = ppo.PPOConfig(task=task, num_envs=num_envs, num_steps=num_steps, seed=seed)
@@ -58,38 +55,35 @@ def _prepare(ppo, task: str, num_envs: int, num_steps: int, num_devices: int, se
     out = jax.block_until_ready(rollout(runner))
     learn = jax.jit(fns.learn).lower(*out[:4]).compile()
     runner = jax.block_until_ready(fns.refresh_runner(learn(*out[:4])[0]))
-    return [fns, rollout, learn, runner]
+    return fns, rollout, learn, runner
 
 
-def _timed_update(state) -> dict:
+def _timed_update(fns, rollout, learn, runner):
+    """One update -> (runner, the seconds of each phase)."""
     import jax
 
-    fns, rollout, learn, runner = state
     t0 = time.perf_counter()
     runner, traj, adv, ret, _ = jax.block_until_ready(rollout(runner))
     t1 = time.perf_counter()
     runner, _ = jax.block_until_ready(learn(runner, traj, adv, ret))
     t2 = time.perf_counter()
     runner = jax.block_until_ready(fns.refresh_runner(runner))
-    state[3] = runner
-    return dict(rollout_s=t1 - t0, learn_s=t2 - t1, refresh_s=time.perf_counter() - t2)
+    return runner, dict(rollout_s=t1 - t0, learn_s=t2 - t1, refresh_s=time.perf_counter() - t2)
 
 
 def compare(baseline_ref: str, *, task: str = "all", reps: int = 16, num_envs: int = 1024, num_steps: int = 16,
             num_devices: int = 2, seed: int = 0) -> list[dict]:
     """One record per version (baseline first): median phase times, env-steps/s, ratio to the baseline."""
-    import jax
-
     from train import ppo as current
 
-    if num_devices > len(jax.devices()):
-        raise ValueError(f"asked for {num_devices} devices, {len(jax.devices())} available")
     versions = {baseline_ref: load_ppo_at(baseline_ref), "working tree": current}
     states = {name: _prepare(mod, task, num_envs, num_steps, num_devices, seed) for name, mod in versions.items()}
     times = {name: {p: [] for p in PHASES} for name in states}
     for _ in range(reps):
-        for name, state in states.items():  # alternating, so drift hits both alike
-            for phase, dt in _timed_update(state).items():
+        for name, (fns, rollout, learn, runner) in states.items():  # alternating, so drift hits both alike
+            runner, phases = _timed_update(fns, rollout, learn, runner)
+            states[name] = (fns, rollout, learn, runner)
+            for phase, dt in phases.items():
                 times[name][phase].append(dt)
     records = []
     for name, phases in times.items():

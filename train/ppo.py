@@ -385,12 +385,15 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
     def mission_table(params):
         return model.apply({"params": params}, ids, method=ActorCritic.mission_table)
 
+    def spread_keys(keys):  # each device generates its share of the fresh layouts; the pool stays replicated
+        return constrain(keys, P("data"))
+
+    split_refresh = mesh is not None and cfg.pool_refresh % mesh.size == 0
+
     def refresh(key, pool):
         """Write `pool_refresh` fresh layouts into the pool; -> (key, pool). Called between updates."""
         key, k_pool = jax.random.split(key)
-        # each device generates its share of the layouts; the pool stays replicated
-        spread = None if mesh is None or cfg.pool_refresh % mesh.size else (lambda keys: constrain(keys, P("data")))
-        return key, W.refresh_pool(k_pool, pool, env_params, cfg.pool_refresh, spread)
+        return key, W.refresh_pool(k_pool, pool, env_params, cfg.pool_refresh, spread_keys if split_refresh else None)
 
     def init_runner(key, params=None, opt_state=None, update=0) -> Runner:
         """A runner with a full pool of fresh layouts and every env at an episode start (host side)."""
