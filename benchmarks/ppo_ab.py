@@ -7,9 +7,11 @@ Why paired: this shared machine's speed drifts by up to 2x within an hour, so tw
 runs minutes apart cannot resolve a 5-10% change. Here both versions are compiled in one
 process and their whole updates (rollout, learning epochs, pool refresh, timed as
 benchmarks/throughput.py times them) alternate, round after round; the claim is the ratio
-of the medians. Only train/ppo.py comes from the ref: everything it imports (jaxgrid,
-train.network, ...) is the working tree's. On the CPU it runs sharded over 2 host devices, as
-training does (it re-executes itself with XLA_FLAGS set, as throughput.py's PPO rows do).
+of the medians. By default only train/ppo.py comes from the ref and everything it imports
+(jaxgrid, train.network, ...) is the working tree's; `--files` names more of the ref's modules
+(e.g. `--files train/network.py train/ppo.py`), which the ref's ppo.py then imports instead.
+On the CPU it runs sharded over 2 host devices, as training does (it re-executes itself with
+XLA_FLAGS set, as throughput.py's PPO rows do).
 """
 
 from __future__ import annotations
@@ -30,16 +32,31 @@ CHILD_ENV = "JAXGRID_PPO_AB_CHILD"
 PHASES = ("rollout_s", "learn_s", "refresh_s")
 
 
-def load_ppo_at(ref: str, root: Path = ROOT):
-    """train/ppo.py as it was at git `ref`, imported as a module of its own."""
-    proc = subprocess.run(["git", "show", f"{ref}:train/ppo.py"], cwd=root, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise ValueError(f"cannot read train/ppo.py at git ref {ref!r}: {proc.stderr.strip() or 'git failed'}")
-    name = "ppo_at_" + re.sub(r"\W", "_", ref)
-    module = types.ModuleType(name)
-    module.__file__ = f"{ref}:train/ppo.py"
-    sys.modules[name] = module  # dataclasses look their module up while the class is built
-    exec(compile(proc.stdout, module.__file__, "exec"), module.__dict__)
+def load_at(ref: str, files=("train/ppo.py",), root: Path = ROOT):
+    """The modules `files` (paths like train/ppo.py) as they were at git `ref`, each imported as a module of its
+    own, in the order given: while one is executed, the ones before it stand in for their dotted names
+    (train.network ...), so its imports see the ref's versions. Returns the last one (the ppo module)."""
+    module = None
+    replaced = {}
+    try:
+        for path in files:
+            proc = subprocess.run(["git", "show", f"{ref}:{path}"], cwd=root, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise ValueError(f"cannot read {path} at git ref {ref!r}: {proc.stderr.strip() or 'git failed'}")
+            dotted = path.removesuffix(".py").replace("/", ".")
+            name = f"{dotted.replace('.', '_')}_at_" + re.sub(r"\W", "_", ref)
+            module = types.ModuleType(name)
+            module.__file__ = f"{ref}:{path}"
+            sys.modules[name] = module  # dataclasses look their module up while the class is built
+            exec(compile(proc.stdout, module.__file__, "exec"), module.__dict__)
+            replaced.setdefault(dotted, sys.modules.get(dotted))
+            sys.modules[dotted] = module
+    finally:
+        for dotted, original in replaced.items():  # the working tree's modules again, for everyone else
+            if original is None:
+                sys.modules.pop(dotted, None)
+            else:
+                sys.modules[dotted] = original
     return module
 
 
@@ -72,11 +89,11 @@ def _timed_update(fns, rollout, learn, runner):
 
 
 def compare(baseline_ref: str, *, task: str = "all", reps: int = 16, num_envs: int = 1024, num_steps: int = 16,
-            num_devices: int = 2, seed: int = 0) -> list[dict]:
+            num_devices: int = 2, seed: int = 0, files=("train/ppo.py",)) -> list[dict]:
     """One record per version (baseline first): median phase times, env-steps/s, ratio to the baseline."""
     from train import ppo as current
 
-    versions = {baseline_ref: load_ppo_at(baseline_ref), "working tree": current}
+    versions = {baseline_ref: load_at(baseline_ref, files), "working tree": current}
     states = {name: _prepare(mod, task, num_envs, num_steps, num_devices, seed) for name, mod in versions.items()}
     times = {name: {p: [] for p in PHASES} for name in states}
     for _ in range(reps):
@@ -110,6 +127,8 @@ def print_table(records: list[dict]) -> None:
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--baseline", required=True, help="git ref whose train/ppo.py is the baseline, e.g. HEAD~1")
+    p.add_argument("--files", nargs="+", default=["train/ppo.py"], metavar="PATH",
+                   help="the ref's modules to use, imported in this order; the last must be train/ppo.py")
     p.add_argument("--task", default="all")
     p.add_argument("--reps", type=int, default=16, help="alternating rounds (each times one update per version)")
     p.add_argument("--envs", type=int, default=1024)
@@ -128,8 +147,10 @@ def main(argv=None) -> int:
         return subprocess.call([sys.executable, __file__, *(sys.argv[1:] if argv is None else argv)], env=env)
     sys.path.insert(0, str(ROOT))
     try:
+        if args.files[-1] != "train/ppo.py":
+            raise ValueError(f"--files must end with train/ppo.py (the update under test), got {args.files[-1]}")
         records = compare(args.baseline, task=args.task, reps=args.reps, num_envs=args.envs, num_steps=args.steps,
-                          num_devices=args.devices)
+                          num_devices=args.devices, files=tuple(args.files))
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

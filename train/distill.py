@@ -228,7 +228,7 @@ def load_teachers(paths: dict[str, str]) -> Teachers:
 
 def actor_logits(model: ActorCritic, params, obs: W.StackedObservation, table) -> jax.Array:
     """(B, 7) policy logits; the critic is not computed."""
-    return model.apply({"params": params}, obs, table, method=lambda m, o, t: m.actor(m.features(o, t)))
+    return model.apply({"params": params}, obs, table, method=ActorCritic.logits)
 
 
 def mission_table(model: ActorCritic, params) -> jax.Array:

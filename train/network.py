@@ -300,16 +300,65 @@ def _frame_conv_fwd(image, kernel, scale):
     return frame_stack_conv2x2(image, kernel, scale), image
 
 
-def _frame_conv_bwd(scale, image, dy):
+def _frame_kernel_grad(image, dy, scale):
+    """The kernel gradient (2, 2, F * C, O) of `frame_stack_conv2x2` for the output gradient dy (B, H-1, W-1, O)."""
     b, f, h, w, c = image.shape
     o = dy.shape[-1]
     pairs_t = _frame_pairs(image).reshape(b * (h - 1), -1).T.astype(jnp.float32)
     d_band = pairs_t @ (dy.reshape(b * (h - 1), (w - 1) * o) * scale)
     d_kernel = jnp.einsum("favcwo,bvw->abfco", d_band.reshape(f, 2, w, c, w - 1, o), _shift_matrix(w))
-    return np.zeros(image.shape, jax.dtypes.float0), d_kernel.reshape(2, 2, f * c, o)
+    return d_kernel.reshape(2, 2, f * c, o)
+
+
+def _frame_conv_bwd(scale, image, dy):
+    return np.zeros(image.shape, jax.dtypes.float0), _frame_kernel_grad(image, dy, scale)
 
 
 frame_stack_conv2x2.defvjp(_frame_conv_fwd, _frame_conv_bwd)
+
+
+def _pool_windows(y: jax.Array) -> jax.Array:
+    """(B, H, W, O) -> (B, H // 2, 2, W // 2, 2, O): the 2x2 pooling windows (floor), as a reshape."""
+    b, h, w, o = y.shape
+    return y[:, : h // 2 * 2, : w // 2 * 2].reshape(b, h // 2, 2, w // 2, 2, o)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def frame_stack_conv_pool(image: jax.Array, kernel: jax.Array, bias: jax.Array, scale: float) -> jax.Array:
+    """relu(max_pool_2x2(`frame_stack_conv2x2`(image, kernel, scale) + bias)): the first layer, fused.
+
+    Why by hand: autodiff of the pool is four strided scatters of the gradient summed into
+    the (B, 6, 6, O) conv output, several passes over it on XLA:CPU; here the backward is one
+    pass, routing each pooled gradient to the window's maxima, then the kernel gradient.
+    Ties (windows whose 2x2 input patches are the same, e.g. four wall cells) share the
+    gradient equally; equal patches contribute equally to the kernel gradient, so any
+    split gives the same result."""
+    return _conv_pool_fwd(image, kernel, bias, scale)[0]
+
+
+def _conv_pool_fwd(image, kernel, bias, scale):
+    conv = frame_stack_conv2x2(image, kernel, scale)
+    windows = _pool_windows(conv)
+    pooled = windows.max(axis=(2, 4))
+    # max commutes with adding a per-channel bias (exactly: rounding is monotonic): pool first
+    out = nn.relu(pooled + bias)
+    return out, (image, windows, pooled, out, conv.shape)
+
+
+def _conv_pool_bwd(scale, saved, d_out):
+    image, windows, pooled, out, conv_shape = saved
+    d = jnp.where(out > 0, d_out, 0.0)
+    at_max = windows == pooled[:, :, None, :, None, :]
+    share = d / at_max.sum(axis=(2, 4))
+    d_windows = jnp.where(at_max, share[:, :, None, :, None, :], 0.0)
+    b, hp, _, wp, _, o = d_windows.shape
+    d_conv = d_windows.reshape(b, 2 * hp, 2 * wp, o)
+    if d_conv.shape != conv_shape:  # an odd conv output: the last row / column is in no window
+        d_conv = jnp.pad(d_conv, ((0, 0), (0, conv_shape[1] - 2 * hp), (0, conv_shape[2] - 2 * wp), (0, 0)))
+    return np.zeros(image.shape, jax.dtypes.float0), _frame_kernel_grad(image, d_conv, scale), d.sum(axis=(0, 1, 2))
+
+
+frame_stack_conv_pool.defvjp(_conv_pool_fwd, _conv_pool_bwd)
 
 
 class Conv2x2(nn.Module):
@@ -328,6 +377,7 @@ class Conv2x2(nn.Module):
 
     features: int
     input_scale: float = 1.0
+    pool: bool = False  # then relu(max_pool_2x2(conv + bias)), fused for the frame stack
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -338,9 +388,11 @@ class Conv2x2(nn.Module):
         if frames:
             if not jnp.issubdtype(x.dtype, jnp.integer):
                 raise TypeError(f"a frame-stack input must be integer (the observation), got {x.dtype}")
+            if self.pool:
+                return frame_stack_conv_pool(x, kernel, bias, self.input_scale)
             return frame_stack_conv2x2(x, kernel, self.input_scale) + bias
-        out = _row_pairs(x * self.input_scale) @ _band(kernel, w)
-        return out.reshape(b, h - 1, w - 1, self.features) + bias
+        out = (_row_pairs(x * self.input_scale) @ _band(kernel, w)).reshape(b, h - 1, w - 1, self.features) + bias
+        return nn.relu(max_pool_2x2(out)) if self.pool else out
 
 
 def max_pool_2x2(x: jax.Array) -> jax.Array:
@@ -362,21 +414,57 @@ class ImageEncoder(nn.Module):
             b, f, w, h, c = image.shape
             image = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(b, w, h, f * c)
         # relu and max commute: pooling first applies the relu to a quarter of the values
-        x = nn.relu(max_pool_2x2(Conv2x2(self.features[0], input_scale=1.0 / 255.0)(image)))
+        x = Conv2x2(self.features[0], input_scale=1.0 / 255.0, pool=True)(image)
         x = nn.relu(Conv2x2(self.features[1])(x))
         x = nn.relu(Conv2x2(self.features[2])(x))
         return x.reshape(x.shape[0], -1)
 
 
-class MLP(nn.Module):
-    hidden: tuple[int, ...]
-    out: int
+class DenseParams(nn.Module):
+    """A dense layer's (kernel (in, out), bias) under `nn.Dense`'s names and this file's init,
+    returned instead of applied, so that layers can be fused before the matmul."""
+
+    in_features: int
+    features: int
 
     @nn.compact
-    def __call__(self, x):
-        for n in self.hidden:
-            x = nn.tanh(dense(n)(x))
-        return dense(self.out)(x)
+    def __call__(self) -> tuple[jax.Array, jax.Array]:
+        kernel = self.param("kernel", unit_row_normal, (self.in_features, self.features))
+        return kernel, self.param("bias", nn.initializers.zeros, (self.features,))
+
+
+class MLPParams(nn.Module):
+    """The layers (Dense_0 ...) of an MLP `sizes[0]` -> ... -> `sizes[-1]`, tanh between them; see `mlp`."""
+
+    sizes: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self) -> list[tuple[jax.Array, jax.Array]]:
+        return [DenseParams(a, b, name=f"Dense_{i}")() for i, (a, b) in enumerate(zip(self.sizes[:-1], self.sizes[1:]))]
+
+
+def mlp(layers, first: jax.Array) -> jax.Array:
+    """The MLP over `layers` [(kernel, bias)], given its first layer's pre-activation."""
+    x = first
+    for kernel, bias in layers[1:]:
+        x = jnp.tanh(x) @ kernel + bias
+    return x
+
+
+def side_by_side(a, b):
+    """Two MLPs of equal depth over the same input as one, their outputs concatenated: first layers side
+    by side, deeper ones block-diagonal. Why: on XLA:CPU the actor's and critic's matmuls are small
+    (64 wide), and one 128-wide matmul per layer costs less than two 64-wide ones and the sum of
+    their input gradients; the zero blocks add no rounding (x * 0 = 0 exactly)."""
+    fused = []
+    for i, ((ka, ba), (kb, bb)) in enumerate(zip(a, b)):
+        if i == 0:
+            kernel = jnp.concatenate([ka, kb], axis=1)
+        else:
+            kernel = jnp.block([[ka, jnp.zeros((ka.shape[0], kb.shape[1]), ka.dtype)],
+                                [jnp.zeros((kb.shape[0], ka.shape[1]), kb.dtype), kb]])
+        fused.append((kernel, jnp.concatenate([ba, bb])))
+    return fused
 
 
 class ActorCritic(nn.Module):
@@ -384,6 +472,11 @@ class ActorCritic(nn.Module):
 
     `table` is `mission_table(ids)` computed with the same parameters; when omitted it is
     computed over all 55 missions inside the call (one GRU pass either way).
+
+    The heads read the features [direction, image, mission] through their first layer, computed
+    by blocks: the mission block is applied to the 55-row table and the result gathered per
+    sample ((55, 128) @ (128, 128) instead of (B, 128) @ (128, 128); the same numbers up to
+    rounding), and the actor and critic run as one MLP (`side_by_side`).
     """
 
     config: NetworkConfig = NetworkConfig()
@@ -394,8 +487,9 @@ class ActorCritic(nn.Module):
         self.direction = dense(cfg.direction_features)
         self.embed = nn.Embed(cfg.vocab_size, cfg.embed_dim, embedding_init=nn.initializers.normal(1.0))
         self.gru = MissionGRU(cfg.gru_features)
-        self.actor = MLP(cfg.hidden, cfg.num_actions)
-        self.critic = MLP(cfg.hidden, 1)
+        n_features = cfg.direction_features + cfg.conv_features[-1] + cfg.gru_features
+        self.actor = MLPParams((n_features, *cfg.hidden, cfg.num_actions))
+        self.critic = MLPParams((n_features, *cfg.hidden, 1))
 
     def mission_table(self, ids: np.ndarray = ALL_MISSIONS) -> jax.Array:
         """(55, gru_features): the GRU's final state for the missions `ids` (a static NumPy array), zero rows elsewhere."""
@@ -404,20 +498,38 @@ class ActorCritic(nn.Module):
         hidden = self.gru(self.embed(jnp.asarray(tokens)), prefix_tree(tokens))
         return jnp.zeros((NUM_MISSIONS, self.config.gru_features), hidden.dtype).at[ids].set(hidden)
 
+    def _direction_image(self, obs: StackedObservation) -> tuple[jax.Array, jax.Array]:
+        direction = self.direction(obs.direction.reshape(obs.direction.shape[0], -1).astype(jnp.float32))
+        return direction, self.image(obs.image)
+
     def features(self, obs: StackedObservation, table: jax.Array | None = None) -> jax.Array:
-        """(B, 208) = [direction 16, image 64, mission 128]."""
+        """(B, 208) = [direction 16, image 64, mission 128], the heads' input."""
         if table is None:
             table = self.mission_table()
-        direction = self.direction(obs.direction.reshape(obs.direction.shape[0], -1).astype(jnp.float32))
-        return jnp.concatenate([direction, self.image(obs.image), table[obs.mission_id]], axis=-1)
+        return jnp.concatenate([*self._direction_image(obs), table[obs.mission_id]], axis=-1)
+
+    def _heads(self, layers, obs: StackedObservation, table: jax.Array | None) -> jax.Array:
+        """The MLP `layers` over the features, its first layer by blocks (the mission block on the table)."""
+        if table is None:
+            table = self.mission_table()
+        direction, image = self._direction_image(obs)
+        kernel, bias = layers[0]
+        n_dir, n_img = direction.shape[-1], image.shape[-1]
+        first = (direction @ kernel[:n_dir] + image @ kernel[n_dir : n_dir + n_img]
+                 + (table @ kernel[n_dir + n_img :])[obs.mission_id] + bias)
+        return mlp(layers, first)
 
     def __call__(self, obs: StackedObservation, table: jax.Array | None = None):
-        x = self.features(obs, table)
-        return distrax.Categorical(logits=self.actor(x)), self.critic(x)[:, 0]
+        out = self._heads(side_by_side(self.actor(), self.critic()), obs, table)
+        return distrax.Categorical(logits=out[:, :-1]), out[:, -1]
+
+    def logits(self, obs: StackedObservation, table: jax.Array | None = None) -> jax.Array:
+        """The actor alone (B, 7), for distillation (the critic is not computed)."""
+        return self._heads(self.actor(), obs, table)
 
     def value(self, obs: StackedObservation, table: jax.Array | None = None) -> jax.Array:
         """The critic alone (B,), for bootstrapping truncated episodes."""
-        return self.critic(self.features(obs, table))[:, 0]
+        return self._heads(self.critic(), obs, table)[:, 0]
 
 
 def dummy_obs(batch: int = 1) -> StackedObservation:
