@@ -12,7 +12,9 @@ import pytest
 import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.build import build_state
-from train.network import ActorCritic, MissionGRU, chain_tree, dummy_obs, init_params, param_count, prefix_tree
+from train.network import (
+    ActorCritic, MissionGRU, chain_tree, dummy_obs, init_params, param_count, prefix_forest, prefix_tree,
+)
 
 
 @pytest.fixture(scope="module")
@@ -175,19 +177,22 @@ def test_gru_matches_pytorch_convention():
     np.testing.assert_allclose(gru.apply({"params": p}, x), h, atol=1e-5)
 
 
-@pytest.mark.parametrize("shared", [True, False])
-def test_gru_hand_written_gradient_matches_autodiff(shared):
-    from train.network import _tree_gru_forward, tree_gru_recurrence
+@pytest.mark.parametrize("shared,groups", [(True, 1), (False, 1), (True, 2), (True, 3)])
+def test_gru_hand_written_gradient_matches_autodiff(shared, groups):
+    from train.network import _chain_tokens, _forest_gru_forward, forest_gru_recurrence
 
-    tokens = np.array([[1, 2, 3, 0, 0], [1, 2, 4, 0, 0], [1, 5, 0, 0, 0], [1, 2, 3, 0, 0]])
-    tree = prefix_tree(tokens) if shared else chain_tree(*tokens.shape)
+    tokens = np.array([[1, 2, 3, 0, 0], [1, 2, 4, 0, 0], [1, 5, 0, 0, 0], [1, 2, 3, 0, 0], [2, 1, 1, 0, 0]])
+    forest = prefix_forest(tokens if shared else _chain_tokens(*tokens.shape), groups)
     k = jax.random.split(jax.random.key(4), 3)
     w_h = jax.random.normal(k[0], (8, 24)) * 0.3
     b_h = jax.random.normal(k[1], (24,)) * 0.3
-    proj = jax.random.normal(k[2], (tree.num_nodes, 24))
-    loss = lambda f: lambda *a: (f(*a) ** 3 * jnp.arange(1.0, 5.0)[:, None]).sum()  # noqa: E731
-    got = jax.grad(loss(tree_gru_recurrence(tree)), argnums=(0, 1, 2))(w_h, b_h, proj)
-    want = jax.grad(loss(lambda *a: _tree_gru_forward(tree, *a)[0]), argnums=(0, 1, 2))(w_h, b_h, proj)
+    proj = jax.random.normal(k[2], (groups, forest.offsets[-1], 24))
+    # only the real slots count (padded ones are never read)
+    weight = np.zeros(forest.leaf.shape, np.float32)  # (groups, slots)
+    weight[forest.row_group, forest.row_slot] = np.arange(1.0, 1.0 + len(tokens))
+    loss = lambda f: lambda *a: (f(*a) ** 3 * weight[..., None]).sum()  # noqa: E731
+    got = jax.grad(loss(forest_gru_recurrence(forest)), argnums=(0, 1, 2))(w_h, b_h, proj)
+    want = jax.grad(loss(lambda *a: _forest_gru_forward(forest, *a)[0]), argnums=(0, 1, 2))(w_h, b_h, proj)
     for g, w in zip(got, want):
         np.testing.assert_allclose(g, w, atol=1e-5, rtol=1e-5)
 
@@ -198,7 +203,40 @@ def test_gru_over_the_prefix_tree_equals_the_gru_per_sequence():
     gru = MissionGRU(8)
     p = gru.init(jax.random.key(2), x)["params"]
     per_sequence = gru.apply({"params": p}, x)
-    np.testing.assert_allclose(gru.apply({"params": p}, x, prefix_tree(tokens)), per_sequence, atol=1e-6)
-    d_tree, d_seq = (jax.grad(lambda p, t=t: (gru.apply({"params": p}, x, t) ** 2).sum())(p) for t in (prefix_tree(tokens), None))
+    np.testing.assert_allclose(gru.apply({"params": p}, x, prefix_forest(tokens)), per_sequence, atol=1e-6)
+    d_tree, d_seq = (
+        jax.grad(lambda p, f=f: (gru.apply({"params": p}, x, f) ** 2).sum())(p) for f in (prefix_forest(tokens), None)
+    )
     for a, b in zip(jax.tree.leaves(d_tree), jax.tree.leaves(d_seq)):
         np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_prefix_forest_splits_into_padded_groups():
+    tokens = jaxgrid.MISSION_TOKENS
+    whole, halves = prefix_forest(tokens), prefix_forest(tokens, 2)
+    assert whole.offsets == prefix_tree(tokens).offsets and whole.groups == 1
+    # contiguous runs of the sorted missions: each half shares its prefixes, so it needs about half the nodes
+    assert halves.groups == 2 and halves.offsets[-1] < 0.55 * whole.offsets[-1]
+    # every mission has one slot, and its group's tree ends there
+    assert sorted(zip(halves.row_group, halves.row_slot)) == sorted(set(zip(halves.row_group, halves.row_slot)))
+    assert halves.leaf_sum.sum() == len(tokens)
+    assert prefix_forest(tokens.copy(), 2) is halves
+    with pytest.raises(ValueError, match="groups"):
+        prefix_forest(tokens[:1], 2)
+
+
+@pytest.mark.parametrize("groups", [2, 4])
+def test_mission_table_in_groups_equals_the_whole(net, groups):
+    """Splitting the GRU into groups (one per device when sharded) changes nothing but the rounding."""
+    model, params = net
+    ids = np.arange(jaxgrid.NUM_MISSIONS)
+
+    def table_and_grad(groups):
+        table = lambda p: model.apply({"params": p}, ids, groups, method=ActorCritic.mission_table)  # noqa: E731
+        w = jax.random.normal(jax.random.key(7), (jaxgrid.NUM_MISSIONS, 128))
+        return table(params), jax.grad(lambda p: (jnp.tanh(table(p)) * w).sum())(params)
+
+    (t1, g1), (tg, gg) = jax.jit(lambda: table_and_grad(1))(), jax.jit(lambda: table_and_grad(groups))()
+    np.testing.assert_allclose(tg, t1, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(gg), jax.tree.leaves(g1)):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)

@@ -1,5 +1,6 @@
 """Data parallel PPO: the update on a 2-device mesh (envs and minibatches sharded, parameters
-replicated) equals the update on one device, up to floating-point reduction order. Runs in a
+replicated, the mission GRU split into one group of missions per device) equals the update on one
+device, up to floating-point reduction order. Runs in a
 subprocess because the host device count is fixed when JAX starts."""
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ SCRIPT = textwrap.dedent(
     from train.ppo import PPOConfig, make_mesh, make_update
 
     assert len(jax.devices()) == 2, jax.devices()
-    cfg = PPOConfig(task="goto_goal", room_counts=(1,), num_envs=64, num_steps=8, num_minibatches=2,
+    # toggle: 12 missions, so the mission GRU runs in one group of them per device
+    cfg = PPOConfig(task="toggle", room_counts=(1,), num_envs=64, num_steps=8, num_minibatches=2,
                     pool_size=128, pool_refresh=16, seed=3)
     one, two = make_update(cfg, make_mesh(1)), make_update(cfg, make_mesh(2))
     # the pool is filled by the jitted refresh, whose layout generation is split over the mesh
@@ -36,13 +38,18 @@ SCRIPT = textwrap.dedent(
         results[name] = jax.device_get((runner.params, runner.opt_state, runner.env, metrics))
         results[name + "_spec"] = (str(env_sharding.spec), len(env_sharding.device_set),
                                    str(runner.params["actor"]["Dense_0"]["kernel"].sharding.spec))
+    # the 2-device rollout places the mission GRU's two groups of node inputs (2, N, E) over the mesh
+    jaxpr = jax.make_jaxpr(two.rollout)(two.init_runner(jax.random.key(0))).jaxpr
+    grouped = any(e.primitive.name == "sharding_constraint" and e.invars[0].aval.shape[:1] == (2,)
+                  and e.invars[0].aval.ndim == 3 and e.invars[0].aval.shape[-1] == cfg.network.embed_dim
+                  for e in jaxpr.eqns)
     (p1, o1, e1, m1), (p2, o2, e2, m2) = results["one"], results["two"]
     diff = lambda a, b: max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
                             for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
     print(json.dumps(dict(
         spec_one=results["one_spec"], spec_two=results["two_spec"],
         params=diff(p1, p2), opt=diff(o1, o2),
-        pool_equal=pool_equal,
+        pool_equal=pool_equal, grouped=grouped,
         env_equal=all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(e1), jax.tree.leaves(e2))),
         metrics={k: [float(m1[k][-1]), float(m2[k][-1])] for k in m1},
         moved=diff(p1, start_params),
@@ -62,6 +69,7 @@ def test_two_device_update_equals_one_device():
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     assert r["spec_two"] == ["P('data',)", 2, "P()"]  # envs split, params replicated
     assert r["pool_equal"]  # the split layout generation makes the same layouts
+    assert r["grouped"]  # the mission GRU runs one group of missions per device
     assert r["env_equal"]  # same actions, so the same trajectories, layouts and pool rows
     assert r["moved"] > 1e-3  # the two updates did change the parameters...
     assert r["params"] < 1e-4 and r["opt"] < 1e-4, r  # ...identically up to reduction order

@@ -382,8 +382,16 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
     def constrain(x, spec):
         return x if mesh is None else jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
 
+    # the mission GRU in one group of missions per device (README, Throughput: computed in full
+    # on every device, it was ~a quarter of the learning phase on 2 host devices)
+    gru_groups = mesh.size if mesh is not None and len(ids) >= mesh.size else 1
+
+    def spread_groups(x):  # the group axis over the mesh
+        return constrain(x, P("data"))
+
     def mission_table(params):
-        return model.apply({"params": params}, ids, method=ActorCritic.mission_table)
+        spread = spread_groups if gru_groups > 1 else None
+        return model.apply({"params": params}, ids, gru_groups, spread, method=ActorCritic.mission_table)
 
     def spread_keys(keys):  # each device generates its share of the fresh layouts; the pool stays replicated
         return constrain(keys, P("data"))
