@@ -104,6 +104,27 @@ def test_image_encoder_matches_a_native_convolution(net, obs6):
     np.testing.assert_allclose(float_image, got, atol=1e-5)
 
 
+@pytest.mark.parametrize("width", [7, 6, 5])
+def test_frame_stack_convolution_in_column_blocks(width):
+    """The first layer's banded form, in blocks of output columns where the output width is even
+    (7 and 5 wide) and in one block where it is odd (6): forward and kernel gradient equal XLA's."""
+    from train.network import _column_blocks, frame_stack_conv2x2
+
+    assert _column_blocks(width) == (3 if width == 7 else 2 if width == 5 else 1)
+    image = jax.random.randint(jax.random.key(0), (3, 4, width, width, 3), 0, 11).astype(jnp.uint8)
+    kernel = jax.random.normal(jax.random.key(1), (2, 2, 12, 5))
+    w = jax.random.normal(jax.random.key(2), (3, width - 1, width - 1, 5))
+
+    def native(k):
+        x = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(3, width, width, 12).astype(jnp.float32) / 255.0
+        return jax.lax.conv_general_dilated(x, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    ours = lambda k: frame_stack_conv2x2(image, k, 1.0 / 255.0)  # noqa: E731
+    np.testing.assert_allclose(ours(kernel), native(kernel), atol=1e-5)
+    grads = [jax.grad(lambda k, f=f: (jnp.tanh(f(k)) * w).sum())(kernel) for f in (ours, native)]
+    np.testing.assert_allclose(grads[0], grads[1], atol=1e-5, rtol=1e-4)
+
+
 def hidden_matmul_rows(fn, *args, features: int = 128):
     """Rows of every (rows, H) @ (H, 3H) matmul in fn's jaxpr: the GRU's hidden steps."""
     jaxpr = jax.make_jaxpr(fn)(*args).jaxpr

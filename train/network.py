@@ -373,11 +373,20 @@ def _frame_band(kernel: jax.Array, frames: int, width: int) -> jax.Array:
     return jnp.einsum("abfco,bvw->favcwo", k, _shift_matrix(width)).reshape(frames * 2 * width * (fc // frames), -1)
 
 
-def _frame_pairs(image: jax.Array) -> jax.Array:
-    """(B, F, H, W, C) -> (B, H - 1, F * 2 * W * C): rows y and y + 1 of every frame, no transpose
-    (for each frame the two rows are one contiguous slice of the observation)."""
+def _column_blocks(width: int) -> int:
+    """How many blocks of output columns the frame-stack convolution computes apart: pairs of
+    columns where the output width (width - 1) is even (3 for the 7-wide view), else one block."""
+    return (width - 1) // 2 if (width - 1) % 2 == 0 else 1
+
+
+def _frame_pairs(image: jax.Array, blocks: int) -> jax.Array:
+    """(B, F, H, W, C) -> (B (H - 1) blocks, F * 2 * (W' + 1) * C), W' = (W - 1) / blocks: for
+    each output row y and each block of W' output columns, rows y and y + 1 of every frame over
+    the W' + 1 input columns that block reads, no transpose (slices of the observation)."""
     b, f, h, w, c = image.shape
-    return jnp.stack([image[:, :, y : y + 2] for y in range(h - 1)], axis=1).reshape(b, h - 1, f * 2 * w * c)
+    wo = (w - 1) // blocks
+    parts = [image[:, :, y : y + 2, k * wo : k * wo + wo + 1] for y in range(h - 1) for k in range(blocks)]
+    return jnp.stack(parts, axis=1).reshape(b * (h - 1) * blocks, f * 2 * (wo + 1) * c)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
@@ -387,14 +396,18 @@ def frame_stack_conv2x2(image: jax.Array, kernel: jax.Array, scale: float) -> ja
 
     For the first layer, whose input is the uint8 observation: the row pairs are taken
     straight from the stacked frames (the kernel, not the image, is rearranged) and stay
-    uint8 (a quarter of the float32 bytes; converted inside the matmul); the scale is applied
-    to the small output. The backward computes the kernel gradient only (the image has
-    none), as pairs^T @ dy with the transpose on the narrow uint8 operand. On XLA:CPU this
-    layer is bound by memory traffic, and in the PPO update's profile the float form's image
-    transpose, row pairs and their f32 transpose for the kernel gradient cost more than its
-    matmuls (README, Throughput)."""
+    uint8 until the matmul reads them; the scale is applied to the small output. The output
+    columns are computed in blocks (`_column_blocks`: three blocks of two for the 7-wide view),
+    each from only the input columns it reads: a (72, 32) band instead of one (168, 96) whose
+    entries are mostly zero (2.3x fewer multiplies; with the pool, the layer's forward and
+    backward measured x1.5 faster at 2,048 samples). The backward computes the kernel
+    gradient only (the image has none), as pairs^T @ dy. On XLA:CPU this layer is bound by
+    memory traffic (README, Throughput)."""
     b, f, h, w, c = image.shape
-    out = (_frame_pairs(image).astype(jnp.float32) @ _frame_band(kernel, f, w)) * scale
+    blocks = _column_blocks(w)
+    wo = (w - 1) // blocks
+    out = (_frame_pairs(image, blocks).astype(jnp.float32) @ _frame_band(kernel, f, wo + 1)) * scale
+    # rows (b, y, block), columns (column within the block, o): the output's (b, y, x, o) order
     return out.reshape(b, h - 1, w - 1, kernel.shape[-1])
 
 
@@ -406,9 +419,11 @@ def _frame_kernel_grad(image, dy, scale):
     """The kernel gradient (2, 2, F * C, O) of `frame_stack_conv2x2` for the output gradient dy (B, H-1, W-1, O)."""
     b, f, h, w, c = image.shape
     o = dy.shape[-1]
-    pairs_t = _frame_pairs(image).reshape(b * (h - 1), -1).T.astype(jnp.float32)
-    d_band = pairs_t @ (dy.reshape(b * (h - 1), (w - 1) * o) * scale)
-    d_kernel = jnp.einsum("favcwo,bvw->abfco", d_band.reshape(f, 2, w, c, w - 1, o), _shift_matrix(w))
+    blocks = _column_blocks(w)
+    wo = (w - 1) // blocks
+    pairs_t = _frame_pairs(image, blocks).T.astype(jnp.float32)
+    d_band = pairs_t @ (dy.reshape(b * (h - 1) * blocks, wo * o) * scale)
+    d_kernel = jnp.einsum("favcwo,bvw->abfco", d_band.reshape(f, 2, wo + 1, c, wo, o), _shift_matrix(wo + 1))
     return d_kernel.reshape(2, 2, f * c, o)
 
 
