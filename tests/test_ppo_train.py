@@ -2,7 +2,7 @@
 policy on the same eval episodes; the run writes its curve, plot and checkpoint; an
 interrupted run resumes and its step count continues; the evaluate CLI reads the checkpoint.
 
-One short run (module fixture, ~80k env steps) serves every test here, and the resumed run
+One short run (module fixture, ~100k env steps) serves every test here, and the resumed run
 reuses its compiled update (same config, same process).
 """
 
@@ -25,9 +25,11 @@ from train.network import init_params
 from train.ppo import PPOConfig, TrainingDiverged, _check_finite, train
 
 TINY = PPOConfig(
-    task="goto_goal", room_counts=(1,), total_steps=80_000, num_envs=128, num_steps=16, num_minibatches=2,
+    task="goto_goal", room_counts=(1,), total_steps=100_000, num_envs=128, num_steps=16, num_minibatches=2,
     lr_init=2e-3, lr_final=1e-3, pool_size=512, pool_refresh=64, seed=0,
 )  # fmt: skip
+# 100k, not 80k: at 80k the greedy policy's eval ranged 4-21 over seeds 0-2 (training is chaotic in the
+# float rounding, so any change to the network's arithmetic moves it); at 100k it gave 17-23
 STOP_SHORT = 2  # updates the first call leaves for the resumed one
 ONE_ROOM = jaxgrid.params_for_task("goto_goal", room_counts=(1,))
 
@@ -44,7 +46,7 @@ def test_learns_goto_goal_above_random(run):
     out, _, _ = run
     model = ev.evaluate("model", "goto_goal", 200, out, env_params=ONE_ROOM)["rows"][0]
     rand = ev.evaluate("random", "goto_goal", 200, env_params=ONE_ROOM)["rows"][0]
-    # random: ~0.5 (a random `done` ends most episodes within a few steps); the tiny run: ~14
+    # random: ~0.5 (a random `done` ends most episodes within a few steps); the tiny run: ~17-23
     assert rand["reward_x100"] < 2.0
     assert model["reward_x100"] > rand["reward_x100"] + 5.0, (model, rand)
     assert model["reward_ci"][0] > rand["reward_ci"][1], (model, rand)

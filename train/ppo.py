@@ -24,8 +24,10 @@ instead of 256 Adam steps per update, which `--minibatches` / `--lr-init` can tr
 Data parallel: `train` shards envs and minibatches over all devices (a 1-D mesh; params
 replicated). Per update the rollout is all-gathered once for the shuffle; each device then
 gathers only its own minibatch rows, an epoch's advantage statistics are two all-reduces,
-an Adam step is one (the gradients), and each device generates its share of the pool's
-fresh layouts. On a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=2 gives one device
+an Adam step is one (the gradients), each device generates its share of the pool's fresh
+layouts, and the mission GRU runs one group of the missions per device (network.PrefixForest:
+the GRU is a chain of 32 dependent levels, and computed whole on every device it was ~a
+quarter of the learning phase on 2 host devices). On a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=2 gives one device
 per core, which also lets XLA's single-threaded fusions run on both cores. Several hosts:
 `--coordinator HOST:PORT --num-processes N --process-id I` on every process
 (train/distributed.py); the mesh then spans every process's devices.
