@@ -125,6 +125,34 @@ def test_frame_stack_convolution_in_column_blocks(width):
     np.testing.assert_allclose(grads[0], grads[1], atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("width", [7, 6])
+def test_fused_first_layer_pool_matches_autodiff(width):
+    """conv + bias -> max-pool 2x2 (floor: a 5-wide conv output drops its last row and column) -> relu, fused
+    with a hand-written backward: the same values and kernel and bias gradients as XLA's ops under autodiff,
+    on real-looking inputs with tied windows (all-zero cells)."""
+    from train.network import frame_stack_conv_pool
+
+    image = jax.random.randint(jax.random.key(0), (3, 4, width, width, 3), 0, 11).astype(jnp.uint8)
+    image = image.at[:, :, :3, :3].set(0)  # tied windows: equal patches
+    kernel = jax.random.normal(jax.random.key(1), (2, 2, 12, 5))
+    bias = jax.random.normal(jax.random.key(2), (5,)) * 0.05
+    p = (width - 1) // 2
+    w = jax.random.normal(jax.random.key(3), (3, p, p, 5))
+
+    def reference(k, b):
+        x = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(3, width, width, 12).astype(jnp.float32) / 255.0
+        y = jax.lax.conv_general_dilated(x, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) + b
+        y = jax.lax.reduce_window(y, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
+        return jax.nn.relu(y)
+
+    ours = lambda k, b: frame_stack_conv_pool(image, k, b, 1.0 / 255.0)  # noqa: E731
+    np.testing.assert_allclose(ours(kernel, bias), reference(kernel, bias), atol=1e-6)
+    loss = lambda f: lambda k, b: (jnp.tanh(f(k, b)) * w).sum()  # noqa: E731
+    grads = [jax.grad(loss(f), argnums=(0, 1))(kernel, bias) for f in (ours, reference)]
+    for a, b in zip(grads[0], grads[1]):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4)
+
+
 def hidden_matmul_rows(fn, *args, features: int = 128):
     """Rows of every (rows, H) @ (H, 3H) matmul in fn's jaxpr: the GRU's hidden steps."""
     jaxpr = jax.make_jaxpr(fn)(*args).jaxpr

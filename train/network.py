@@ -229,7 +229,9 @@ def _prefix_forest(tokens_bytes: bytes, shape: tuple[int, int], groups: int) -> 
         row_group[rows], row_slot[rows] = g, np.arange(len(rows))
     real_slot = np.arange(slots)[None, :] < np.array([len(r) for r in members])[:, None]
     leaf_sum = ((np.arange(n[-1])[None, :, None] == leaf[:, None, :]) & real_slot[:, None, :]).astype(np.float32)
-    return PrefixForest(tuple(parents), offsets, node_row, node_step, leaf, tuple(child_sum), leaf_sum, row_group, row_slot)
+    return PrefixForest(
+        tuple(parents), offsets, node_row, node_step, leaf, tuple(child_sum), leaf_sum, row_group, row_slot
+    )
 
 
 def prefix_forest(tokens: np.ndarray, groups: int = 1) -> PrefixForest:
@@ -255,7 +257,8 @@ def _rows_matmul(x, w):
 
 
 def _forest_gru_forward(forest: PrefixForest, w_h, b_h, projected):
-    """PyTorch's GRU over the forest: projected (G, N, 3H) = x W_i + b_i per node -> (states per slot (G, S, H), residuals)."""
+    """PyTorch's GRU over the forest: projected (G, N, 3H) = x W_i + b_i per node ->
+    (final states per slot (G, S, H), residuals)."""
     h_dim = w_h.shape[0]
     h = None  # the root's state is zero
     saved = []
@@ -459,11 +462,12 @@ def _conv_pool_fwd(image, kernel, bias, scale):
     pooled = windows.max(axis=(2, 4))
     # max commutes with adding a per-channel bias (exactly: rounding is monotonic): pool first
     out = nn.relu(pooled + bias)
-    return out, (image, windows, pooled, out, conv.shape)
+    return out, (image, windows, pooled, out)
 
 
 def _conv_pool_bwd(scale, saved, d_out):
-    image, windows, pooled, out, conv_shape = saved
+    image, windows, pooled, out = saved
+    conv_shape = (image.shape[0], image.shape[2] - 1, image.shape[3] - 1, out.shape[-1])
     d = jnp.where(out > 0, d_out, 0.0)
     at_max = windows == pooled[:, :, None, :, None, :]
     share = d / at_max.sum(axis=(2, 4))
@@ -486,15 +490,17 @@ class Conv2x2(nn.Module):
     is [input row x, input row x + 1] @ that matrix. Why not XLA's convolution: on XLA:CPU its
     gradient inside a `scan` (the minibatch loop) is ~15x slower; and why not im2col: the
     row form reads contiguous (W * C)-wide slices instead of C-wide ones, ~25% faster for the
-    whole encoder here despite its extra zero multiplies (3.5x for the 7-wide first layer).
-    Input: (B, H, W, C) floats, or the integer frame stack (B, F, H, W, C') whose channels
-    are the F x C' (oldest frame first), read as its values x `input_scale` (the observation,
-    through `frame_stack_conv2x2`).
+    whole encoder here despite its extra zero multiplies (the 7-wide first layer, where they
+    were 3.5x, now runs in blocks of columns: `frame_stack_conv2x2`). Input: (B, H, W, C)
+    floats, or the integer frame stack (B, F, H, W, C') whose channels are the F x C' (oldest
+    frame first), read as its values x `input_scale` (the observation, through
+    `frame_stack_conv2x2`). With `pool`, the output is relu(max_pool_2x2(conv + bias)), the
+    first layer's (`frame_stack_conv_pool` for the frame stack).
     """
 
     features: int
     input_scale: float = 1.0
-    pool: bool = False  # then relu(max_pool_2x2(conv + bias)), fused for the frame stack
+    pool: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:

@@ -27,8 +27,9 @@ gathers only its own minibatch rows, an epoch's advantage statistics are two all
 an Adam step is one (the gradients), each device generates its share of the pool's fresh
 layouts, and the mission GRU runs one group of the missions per device (network.PrefixForest:
 the GRU is a chain of 32 dependent levels, and computed whole on every device it was ~a
-quarter of the learning phase on 2 host devices). On a CPU, XLA_FLAGS=--xla_force_host_platform_device_count=2 gives one device
-per core, which also lets XLA's single-threaded fusions run on both cores. Several hosts:
+quarter of the learning phase on 2 host devices). On a CPU,
+XLA_FLAGS=--xla_force_host_platform_device_count=2 gives one device per core, which also lets
+XLA's single-threaded fusions run on both cores. Several hosts:
 `--coordinator HOST:PORT --num-processes N --process-id I` on every process
 (train/distributed.py); the mesh then spans every process's devices.
 
@@ -384,26 +385,24 @@ def make_update(cfg: PPOConfig, mesh: Mesh | None = None) -> PPOFunctions:
     def constrain(x, spec):
         return x if mesh is None else jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
 
+    def over_devices(x):  # the leading axis split over the mesh
+        return constrain(x, P("data"))
+
     # the mission GRU in one group of missions per device (README, Throughput: computed in full
     # on every device, it was ~a quarter of the learning phase on 2 host devices)
     gru_groups = mesh.size if mesh is not None and len(ids) >= mesh.size else 1
 
-    def spread_groups(x):  # the group axis over the mesh
-        return constrain(x, P("data"))
-
     def mission_table(params):
-        spread = spread_groups if gru_groups > 1 else None
+        spread = over_devices if gru_groups > 1 else None
         return model.apply({"params": params}, ids, gru_groups, spread, method=ActorCritic.mission_table)
-
-    def spread_keys(keys):  # each device generates its share of the fresh layouts; the pool stays replicated
-        return constrain(keys, P("data"))
 
     split_refresh = mesh is not None and cfg.pool_refresh % mesh.size == 0
 
     def refresh(key, pool):
         """Write `pool_refresh` fresh layouts into the pool; -> (key, pool). Called between updates."""
         key, k_pool = jax.random.split(key)
-        return key, W.refresh_pool(k_pool, pool, env_params, cfg.pool_refresh, spread_keys if split_refresh else None)
+        # each device generates its share of the fresh layouts; the pool stays replicated
+        return key, W.refresh_pool(k_pool, pool, env_params, cfg.pool_refresh, over_devices if split_refresh else None)
 
     def init_runner(key, params=None, opt_state=None, update=0) -> Runner:
         """A runner with a full pool of fresh layouts and every env at an episode start (host side)."""
