@@ -12,9 +12,8 @@ import pytest
 import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.build import build_state
-from train.network import (
-    ActorCritic, MissionGRU, chain_tree, dummy_obs, init_params, param_count, prefix_forest, prefix_tree,
-)
+from train.mission_gru import MissionGRU, chain_tree, prefix_forest, prefix_tree
+from train.network import ActorCritic, dummy_obs, init_params, param_count
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +107,7 @@ def test_image_encoder_matches_a_native_convolution(net, obs6):
 def test_frame_stack_convolution_in_column_blocks(width):
     """The first layer's banded form, in blocks of output columns where the output width is even
     (7 and 5 wide) and in one block where it is odd (6): forward and kernel gradient equal XLA's."""
-    from train.network import _column_blocks, frame_stack_conv2x2
+    from train.conv2x2 import _column_blocks, frame_stack_conv2x2
 
     assert _column_blocks(width) == (3 if width == 7 else 2 if width == 5 else 1)
     image = jax.random.randint(jax.random.key(0), (3, 4, width, width, 3), 0, 11).astype(jnp.uint8)
@@ -130,7 +129,7 @@ def test_fused_first_layer_pool_matches_autodiff(width):
     """conv + bias -> max-pool 2x2 (floor: a 5-wide conv output drops its last row and column) -> relu, fused
     with a hand-written backward: the same values and kernel and bias gradients as XLA's ops under autodiff,
     on real-looking inputs with tied windows (all-zero cells)."""
-    from train.network import frame_stack_conv_pool
+    from train.conv2x2 import frame_stack_conv_pool
 
     image = jax.random.randint(jax.random.key(0), (3, 4, width, width, 3), 0, 11).astype(jnp.uint8)
     image = image.at[:, :, :3, :3].set(0)  # tied windows: equal patches
@@ -228,7 +227,7 @@ def test_gru_matches_pytorch_convention():
 
 @pytest.mark.parametrize("shared,groups", [(True, 1), (False, 1), (True, 2), (True, 3)])
 def test_gru_hand_written_gradient_matches_autodiff(shared, groups):
-    from train.network import _chain_tokens, _forest_gru_forward, forest_gru_recurrence
+    from train.mission_gru import _chain_tokens, _forest_gru_forward, forest_gru_recurrence
 
     tokens = np.array([[1, 2, 3, 0, 0], [1, 2, 4, 0, 0], [1, 5, 0, 0, 0], [1, 2, 3, 0, 0], [2, 1, 1, 0, 0]])
     forest = prefix_forest(tokens if shared else _chain_tokens(*tokens.shape), groups)
