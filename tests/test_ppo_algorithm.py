@@ -9,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from train.ppo import PPOConfig, _push_recent, gae, learning_rate, normalize_advantages, ppo_loss, shuffled_indices
+from train.ppo_algorithm import gae, learning_rate, normalize_advantages, ppo_loss, shuffled_indices
+from train.ppo_config import PPOConfig
+from train.ppo_update import _push_recent
 
 CFG = PPOConfig()
 

@@ -4,7 +4,8 @@ Layout (one orbax step directory per save, inside a run's `ckpt/` folder):
 
     RUN/ckpt/<env_step>/params      the network parameters (StandardSave)
                        /opt_state   the optimiser state, for `--resume` (optional)
-                       /config      JSON: {"format", "network": NetworkConfig, "ppo": PPOConfig fields}
+                       /config      JSON: {"format", "network": NetworkConfig, "task", and the trainer's
+                                    own config: "ppo" (PPOConfig fields), "pbt" or "distill"}
                        /meta        JSON: {"env_steps", "update", "key", "wall_s", ...}
 
 `load(path)` accepts a run directory, its `ckpt/` folder (the latest step is used) or one
@@ -41,6 +42,12 @@ class Checkpoint:
     config: dict  # {"format", "network", "ppo"}
     meta: dict  # {"env_steps", "update", "key", ...}
     opt_state: Any = None  # only when asked for (`opt_state_like`)
+
+
+def trained_task(config: dict) -> str | None:
+    """The task a checkpoint's executor was trained on: the config's "task" (older PPO checkpoints:
+    their "ppo" config's), or None when it names none."""
+    return config.get("task") or config.get("ppo", {}).get("task")
 
 
 def _quiet_orbax():
