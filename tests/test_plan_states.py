@@ -1,4 +1,9 @@
-"""Complex-mission subtask starts (train/plan_states.py) and the pool's fixed rows that train on them."""
+"""Complex-mission subtask starts (train/plan_states.py), their file (train/start_states.py) and the pool's fixed
+rows that train on them."""
+
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +17,7 @@ from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import evaluate as ev
 from train import plan_states as ps
 from train import ppo
+from train import start_states as ss
 
 EPISODES = 12
 
@@ -20,7 +26,7 @@ EPISODES = 12
 def starts(tmp_path_factory):
     """The hand-overs of 12 complex missions (symbolic planner + oracle), saved and loaded back."""
     states, summary = ps.collect(EPISODES, seed=3, chunk=EPISODES, log=lambda *_: None)
-    path = ps.save(tmp_path_factory.mktemp("starts") / "starts.npz", states, summary)
+    path = ss.save(tmp_path_factory.mktemp("starts") / "starts.npz", states, summary)
     return states, summary, path
 
 
@@ -41,31 +47,40 @@ def test_every_episode_hands_over_its_subtasks_as_fresh_starts(starts):
 def test_the_oracle_completes_every_start_as_its_own_subtask_episode(starts):
     """The snapshots are consistent worlds: each subtask is achievable from its start."""
     states, _, path = starts
-    loaded, obs, _ = ps.load(path)
+    loaded, obs, _ = ss.load(path)
     result = ev.run_episodes(ev.oracle_policy, None, jaxgrid.params_for_task("complex"), (loaded, obs), jax.random.key(0))
     assert np.all(result["reward"] > 0), np.flatnonzero(result["reward"] <= 0)
 
 
 def test_save_load_round_trip_and_clear_errors(starts, tmp_path):
     states, summary, path = starts
-    loaded, obs, meta = ps.load(path)
+    loaded, obs, meta = ss.load(path)
     assert meta == summary
     for name, value in vars(states).items():
         np.testing.assert_array_equal(np.asarray(getattr(loaded, name)), np.asarray(value))
     assert obs.image.shape == (summary["starts"], 7, 7, 3)
-    with pytest.raises(ps.StartStatesError, match="does not exist"):
-        ps.load(tmp_path / "missing.npz")
+    with pytest.raises(ss.StartStatesError, match="does not exist"):
+        ss.load(tmp_path / "missing.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip file")
-    with pytest.raises(ps.StartStatesError, match="cannot read"):
-        ps.load(tmp_path / "junk.npz")
+    with pytest.raises(ss.StartStatesError, match="cannot read"):
+        ss.load(tmp_path / "junk.npz")
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
-    with pytest.raises(ps.StartStatesError, match="not a start-state file"):
-        ps.load(tmp_path / "other.npz")
+    with pytest.raises(ss.StartStatesError, match="not a start-state file"):
+        ss.load(tmp_path / "other.npz")
+
+
+def test_the_file_format_imports_neither_the_planner_nor_the_loop():
+    """PPO loads start states through train/start_states.py alone."""
+    code = ("import sys, train.start_states; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'planner' or m == 'train.hierarchy'))")
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root).stdout
+    assert out.strip() == "[]"
 
 
 def test_fixed_rows_are_drawn_at_their_rate_and_never_refreshed(starts):
     states, _, path = starts
-    loaded, obs, _ = ps.load(path)
+    loaded, obs, _ = ss.load(path)
     params = jaxgrid.EnvParams()
     pool = W.with_fixed_rows(W.make_pool(jax.random.key(0), params, 8), loaded, obs, 0.25)
     assert pool.size == 8 + len(loaded.step_count) and pool.fresh_rows == 8
@@ -89,7 +104,7 @@ def test_ppo_runner_starts_episodes_from_the_file(starts):
     cfg = ppo.PPOConfig(task="toggle", num_envs=8, num_steps=4, num_minibatches=2, pool_size=8, pool_refresh=8,
                         start_states=str(path), start_fraction=1.0)  # fmt: skip
     fns = ppo.make_update(cfg)
-    loaded, _, _ = ps.load(path)
+    loaded, _, _ = ss.load(path)
     assert set(np.unique(loaded.mission_id)) <= set(fns.mission_ids.tolist())
     assert set(ppo.task_mission_ids(cfg.env_params()).tolist()) <= set(fns.mission_ids.tolist())
     runner = fns.init_runner(jax.random.key(0))

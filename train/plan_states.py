@@ -10,9 +10,9 @@ its key in hand, a key that came out of a box, the goal behind a door it has jus
 benchmark's attribution puts most failures there (timeouts on toggle and on the final
 go-to-goal). This module plays complex missions with the symbolic planner and the oracle
 executor (the 100% ceiling), snapshots the world at every subtask hand-over and saves the
-snapshots as fresh subtask episodes (mission set, step count 0, toggle flag clear);
-`train/ppo.py --start-states` draws a fraction of its training episodes from them
-(`jaxgrid.wrappers.with_fixed_rows`).
+snapshots as fresh subtask episodes (mission set, step count 0, toggle flag clear) in the
+file format of `train/start_states.py`; `train/ppo.py --start-states` draws a fraction of its
+training episodes from them (`jaxgrid.wrappers.with_fixed_rows`).
 
 The layouts come from `--seed`'s own keys, never the evaluation keys (train/evaluate.py's
 EVAL_SEED folds in the task index), so the benchmark's 1000 episodes are not trained on.
@@ -38,13 +38,12 @@ import jaxgrid
 from jaxgrid.constants import DONE
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train.hierarchy import select_rows
+from train.start_states import save
+
+# the file format's home is train/start_states.py; re-exported for callers of plan_states.load
+from train.start_states import StartStatesError, load  # noqa: F401
 
 TASK = "complex"
-FORMAT = "jaxgrid-start-states/1"
-
-
-class StartStatesError(ValueError):
-    """A start-state file that is missing, unreadable or not of this format."""
 
 
 @functools.lru_cache(maxsize=None)
@@ -124,46 +123,6 @@ def collect(episodes: int, seed: int = 0, chunk: int = 2000, log=print) -> tuple
         collect_s=time.perf_counter() - start,
     )  # fmt: skip
     return starts, summary
-
-
-def save(path: str | Path, starts: jaxgrid.EnvState, summary: dict) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {f"state.{name}": np.asarray(value) for name, value in vars(starts).items()}
-    with open(path, "wb") as f:  # an explicit file handle keeps numpy from appending ".npz"
-        np.savez_compressed(f, format=np.asarray(FORMAT), summary=np.asarray(json.dumps(summary)), **arrays)
-    return path
-
-
-def load(path: str | Path, see_through_walls: bool = True) -> tuple[jaxgrid.EnvState, jaxgrid.Observation, dict]:
-    """(start states, their first observations, summary), as numpy-backed pytrees; a clear
-    StartStatesError for a missing, corrupt or foreign file."""
-    path = Path(path)
-    if not path.is_file():
-        raise StartStatesError(f"start-state file {path} does not exist (make one with train/plan_states.py)")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            files = {name: data[name] for name in data.files}
-    except Exception as err:  # zip, pickle or value errors: all mean "not a readable start-state file"
-        raise StartStatesError(f"cannot read start-state file {path}: {type(err).__name__}: {err}") from None
-    if files.get("format") is None or str(files["format"]) != FORMAT:
-        raise StartStatesError(f"{path} is not a start-state file ({FORMAT}); make one with train/plan_states.py")
-    like = jax.eval_shape(lambda k: jaxgrid.reset(k)[0], jax.random.key(0))
-    fields = {}
-    for name, spec in vars(like).items():
-        value = files.get(f"state.{name}")
-        if value is None or value.shape[1:] != spec.shape or value.dtype != spec.dtype:
-            got = "missing" if value is None else f"{value.dtype}{list(value.shape)}"
-            raise StartStatesError(f"{path}: field {name!r} is {got}, expected {spec.dtype}[N, {', '.join(map(str, spec.shape))}]")
-        fields[name] = value
-    counts = {v.shape[0] for v in fields.values()}
-    if len(counts) != 1 or 0 in counts:
-        raise StartStatesError(f"{path}: the fields disagree on the number of start states or hold none ({sorted(counts)})")
-    states = jaxgrid.EnvState(**fields)
-    if not np.all((states.mission_id >= 0) & (states.mission_id < jaxgrid.NUM_MISSIONS)):
-        raise StartStatesError(f"{path}: mission ids outside 0..{jaxgrid.NUM_MISSIONS - 1}")
-    obs = jax.device_get(jax.jit(jax.vmap(jaxgrid.observe, in_axes=(0, None)), static_argnums=1)(states, see_through_walls))
-    return states, obs, json.loads(str(files["summary"]))
 
 
 def main(argv=None) -> int:
