@@ -39,29 +39,29 @@ from __future__ import annotations
 
 import argparse
 import collections
-import csv
 import dataclasses
 import json
 import os
 import platform
-import re
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if __package__ in (None, ""):  # `python benchmarks/hierarchical.py`: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxgrid  # noqa: E402
-from jaxgrid.constants import DONE  # noqa: E402
+from benchmarks.hierarchical_output import format_attribution, format_table_10, format_table_11, write_outputs  # noqa: E402
 from planner.symbolic import SymbolicPlanner  # noqa: E402
 from planner.verify import verify  # noqa: E402
-from train import evaluate as ev  # noqa: E402
-from train.hierarchy import ATTRIBUTIONS, EXECUTOR, TIMEOUT_FAIL, Executor, LoopConfig, replay, run_hierarchical  # noqa: E402
+from train.evaluate import EVAL_SEED, eval_keys, eval_layouts, summarize  # noqa: E402
+from train.executors import make_executor  # noqa: E402
+from train.hierarchy import ATTRIBUTIONS, EXECUTOR, TIMEOUT_FAIL, Executor, LoopConfig, run_hierarchical  # noqa: E402
 
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")
@@ -71,14 +71,8 @@ DEFAULT_PLANNERS = "verified,symbolic"
 DEFAULT_EXECUTORS = "all,distilled,plan_tuned,complex,oracle"
 TASK = "complex"
 
-# SPEC Part B 8: Table 10 (mean reward x 100; likely 10-episode means) and Table 11 (the first 10 episodes).
+# SPEC Part B 8: Table 10 (mean reward x 100; likely 10-episode means); Table 11 is in hierarchical_output.py.
 PAPER_TABLE_10 = {"all": ("PPO", 33), "distilled": ("Distilled PPO", 55), "complex": ("No LM", 43)}
-PAPER_TABLE_11 = (
-    ("No Language Model (paper)", (0, 0.95537, 0, 0, 0.72479, 0.82893, 0, 0.86612, 0, 0.95537)),
-    ("Distilled PPO (paper)", (0.73223, 0.94793, 0.72479, 0, 0.75634, 0.75233, 0.57603, 0, 0, 0.96281)),
-    ("PPO (paper README)", (0, 0.94864, 0, 0, 0.71276, 0.73223, 0, 0, 0, 0.94360)),
-    ("MoE (paper README)", (0.74711, 0.94694, 0.72378, 0, 0.71574, 0.72143, 0, 0.87413, 0, 0.95188)),
-)
 
 
 class UsageError(Exception):
@@ -106,7 +100,7 @@ class BenchConfig:
     """The run's settings, parsed once from the command line."""
 
     episodes: int
-    seed: int = ev.EVAL_SEED
+    seed: int = EVAL_SEED
     max_replans: int = 2
     reset_stack: bool = False
     decoder: str = "choices"
@@ -170,10 +164,6 @@ def row_label(planner: PlannerSpec | None, executor: str) -> str:
     return f"{planner.label} + {executor}"
 
 
-def slug(text: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
-
-
 # --- building planners and executors -----------------------------------------------------
 
 
@@ -212,20 +202,6 @@ def load_llm(model: str | None, cfg: BenchConfig):
     return planner
 
 
-def make_executor(name: str, path: str | None):
-    """(Executor, metadata) or (None, reason) when the checkpoint cannot be loaded."""
-    if name == "oracle":
-        return Executor("oracle", ev.oracle_policy), dict(checkpoint=None)
-    try:
-        model, params, restored = ev.load_model(path)
-    except ev.ckpt.CheckpointError as err:
-        return None, f"skipped: {err}"
-    table = jax.jit(lambda p: model.apply({"params": p}, method=ev.ActorCritic.mission_table))(params)
-    meta = dict(checkpoint=str(restored.path), trained_env_steps=restored.meta.get("env_steps"),
-                trained_task=restored.config.get("ppo", {}).get("task"))  # fmt: skip
-    return Executor(name, ev.model_policy(model.config), (params, table)), meta
-
-
 # --- one row -------------------------------------------------------------------------------
 
 
@@ -239,7 +215,7 @@ def paper_comparable(row: Row) -> bool:
 def row_record(row: Row, logs, timing, meta: dict, cfg: BenchConfig) -> dict:
     rewards = np.array([log.reward for log in logs], np.float64)
     lengths = np.array([log.steps for log in logs])
-    summary = ev.summarize(dict(reward=rewards, length=lengths, mission_id=np.full(len(logs), jaxgrid.mission_id("go to goal"))))[0]
+    summary = summarize(dict(reward=rewards, length=lengths, mission_id=np.full(len(logs), jaxgrid.mission_id("go to goal"))))[0]
     failures = collections.Counter(log.attribution for log in logs if log.attribution)
     by_kind = {cat: collections.Counter(log.failed_kind for log in logs if log.attribution == cat) for cat in (EXECUTOR, TIMEOUT_FAIL)}
     by_subtask = collections.Counter(f"{log.failed_subtask}:{log.failed_kind}" for log in logs if log.attribution == EXECUTOR)
@@ -302,170 +278,6 @@ def run_row(row: Row, executor: Executor, meta: dict, planner, layouts, memo: di
     return row.record
 
 
-# --- output --------------------------------------------------------------------------------
-
-
-def _ci(values, scale=1.0, fmt="5.1f") -> str:
-    return f"[{values[0] * scale:{fmt}}, {values[1] * scale:{fmt}}]"
-
-
-def format_table_10(records: list[dict], episodes: int, seed: int) -> str:
-    lines = [
-        f"Table 10: complex missions (2-4 rooms, locked doors p=0.5, boxed keys p=0.5), {episodes} episodes, eval seed {seed}",
-        f"{'row':34} {'reward x100 [95% CI]':22} {'success % [95% CI]':22} {'paper':>18} {'steps':>6} {'plan_s':>8} {'exec_s':>7} {'compile_s':>9}",
-    ]  # fmt: skip
-    for r in records:
-        if r.get("skipped"):
-            lines.append(f"{r['row']:34} {r['reason']}")
-            continue
-        reward = f"{r['mean_reward_x100']:5.1f} {_ci(r['mean_reward_x100_ci95'])}"
-        success = f"{r['success_rate'] * 100:5.1f} {_ci(r['success_rate_ci95'], 100)}"
-        paper = f"{r['paper_mean_reward_x100']} {r['paper_name']}" if r["paper_name"] else "-"
-        plan = f"{r['plan_s']:8.2f}" if r["planner"] else f"{'-':>8}"
-        lines.append(f"{r['row']:34} {reward:22} {success:22} {paper:>18} {r['mean_steps']:6.1f} {plan} {r['exec_s']:7.2f} "
-                     f"{r['compile_s']:9.1f}")  # fmt: skip
-    lines.append("paper: the paper's Table 10 (PPO = qwen3:30b planner + the all executor; No LM = end-to-end PPO; "
-                 "likely 10-episode means, Table 11). plan_s: planner time for the row's distinct scenes.")
-    return "\n".join(lines)
-
-
-def format_table_11(records: list[dict]) -> str:
-    lines = ["Table 11: reward of each of the first 10 episodes",
-             f"{'row':34} " + " ".join(f"{i + 1:>5}" for i in range(10)) + "   mean"]  # fmt: skip
-    for name, values in PAPER_TABLE_11:
-        lines.append(f"{name:34} " + " ".join(f"{v:5.3f}" for v in values) + f"  {np.mean(values):5.3f}")
-    for r in records:
-        if r.get("skipped"):
-            continue
-        values = r["first10_rewards"]
-        cells = [f"{v:5.3f}" for v in values] + [f"{'-':>5}"] * (10 - len(values))
-        lines.append(f"{r['row']:34} " + " ".join(cells) + f"  {np.mean(values):5.3f}")
-    return "\n".join(lines)
-
-
-def format_attribution(records: list[dict]) -> str:
-    lines = ["Failure attribution (first fault of every failed episode)",
-             f"{'row':34} {'failed':>6} {'invalid':>7} {'wrong':>6} {'executor':>8} {'timeout':>7}  executor failures by subtask "
-             f"(number:type), timeouts by type; first-plan paths"]  # fmt: skip
-    for r in records:
-        if r.get("skipped"):
-            continue
-        f = r["failures"]
-        detail = ", ".join(f"#{k} {v}" for k, v in r["executor_failures_by_subtask"].items()) or "-"
-        timeouts = ", ".join(f"{k} {v}" for k, v in r["timeouts_by_kind"].items()) or "-"
-        paths = ", ".join(f"{k} {v}" for k, v in r["first_plan_paths"].items()) or "-"
-        extra = f"; unattributed {f['unattributed']}" if f["unattributed"] else ""
-        lines.append(f"{r['row']:34} {r['failed']:6d} {f['invalid_plan']:7d} {f['valid_but_wrong_plan']:6d} "
-                     f"{f['executor_failure']:8d} {f['timeout']:7d}  exec: {detail}; timeout: {timeouts}; plans: {paths}{extra}")  # fmt: skip
-    lines.append("invalid: the plan fails on the true scene and on the text the planner read (or there is no plan); wrong: it "
-                 "passes on the text but not on the true scene; executor: a `done` that did not complete subtask #k of a "
-                 "plan valid on the true scene; timeout: the 121 steps ran out on that subtask.")  # fmt: skip
-    return "\n".join(lines)
-
-
-def episode_rows(rows: list[Row], seed: int) -> list[dict]:
-    out = []
-    for row in rows:
-        for log in row.logs:
-            rec = log.record()
-            out.append(dict(row=row.label, planner=row.planner.label if row.planner else None, executor=row.executor,
-                            eval_seed=seed, **rec))  # fmt: skip
-    return out
-
-
-def write_csv(path: Path, episodes: list[dict]) -> None:
-    fields = ["row", "planner", "executor", "episode", "eval_seed", "reward", "success", "steps", "end", "attribution",
-              "failed_subtask", "failed_kind", "plans", "first_plan", "first_plan_path", "first_plan_valid",
-              "first_plan_valid_true", "subtasks"]  # fmt: skip
-    with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=fields)
-        writer.writeheader()
-        for e in episodes:
-            first = e["plans"][0] if e["plans"] else None
-            writer.writerow(dict(
-                row=e["row"], planner=e["planner"], executor=e["executor"], episode=e["episode"], eval_seed=e["eval_seed"],
-                reward=f"{e['reward']:.5f}", success=int(e["success"]), steps=e["steps"], end=e["end"],
-                attribution=e["attribution"] or "", failed_subtask=e["failed_subtask"] or "", failed_kind=e["failed_kind"] or "",
-                plans=len(e["plans"]),
-                first_plan="; ".join(first["steps"]) if first and first["steps"] else "",
-                first_plan_path=first["path"] if first else "", first_plan_valid=int(first["valid"]) if first else "",
-                first_plan_valid_true=int(first["valid_true"]) if first else "",
-                subtasks="; ".join(f"{s['subtask']}={s['outcome']}@{s['step']}" for s in e["subtasks"]),
-            ))  # fmt: skip
-
-
-def gif_choices(logs) -> list[tuple[str, object]]:
-    """One success and the first failure of each attribution category."""
-    chosen, seen = [], set()
-    for log in logs:
-        kind = "success" if log.success else log.attribution
-        if kind not in seen:
-            seen.add(kind)
-            chosen.append((kind, log))
-    return chosen
-
-
-def subtask_labels(log) -> list[str]:
-    """The caption note for each handed-over subtask, in the order the loop handed them over."""
-    labels = []
-    if not log.plans:
-        return [f"end-to-end: {jaxgrid.MISSIONS[log.missions[0]]}"] if log.missions else []
-    for p, plan in enumerate(log.plans):
-        steps = plan.steps or ()
-        for j in range(len(steps)):
-            labels.append(f"subtask {j + 1}/{len(steps)} of plan {p + 1} ({plan.path})")
-    return labels
-
-
-def write_gif(path: Path, state, log, env_params, tile: int = 24) -> None:
-    import imageio.v3 as iio
-    from jaxgrid.render import CAPTION_BG, episode_caption, render
-
-    labels = subtask_labels(log)
-    frames, switches, total = [], 0, 0.0
-    prev = DONE
-    mission = jaxgrid.MISSIONS[int(state.mission_id)]
-    for state, action, reward in replay(state, log, env_params):
-        if action is not None:
-            switches += prev == DONE
-            prev = action
-            total += reward
-        note = labels[max(switches - 1, 0)] if labels else "no plan"
-        if action is not None and len(frames) == len(log.actions):
-            note = f"episode over: {log.end}, reward {total:.2f}" + (f", {log.attribution}" if log.attribution else "")
-            if log.failed_subtask:
-                note += f" on subtask {log.failed_subtask} ({log.failed_kind})"
-        caption = episode_caption(state, env_params, action=action, reward=reward, mission=mission, note=note)
-        frames.append(render(state, env_params, tile=tile, caption=caption))
-    if abs(total - log.reward) > 1e-6:
-        raise RuntimeError(f"replay of episode {log.episode} gave reward {total}, the loop {log.reward}")
-    height = max(f.shape[0] for f in frames)
-    movie = np.empty((len(frames), height, frames[0].shape[1], 3), np.uint8)
-    movie[:] = CAPTION_BG
-    for i, frame in enumerate(frames):
-        movie[i, : frame.shape[0]] = frame
-    path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, movie, duration=[150] * (len(frames) - 1) + [1500], loop=0)
-
-
-def write_outputs(out: Path, rows: list[Row], layouts, cfg: BenchConfig) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
-    episodes = episode_rows(rows, cfg.seed)
-    write_csv(out / "episodes.csv", episodes)
-    (out / "episodes.json").write_text(json.dumps(episodes) + "\n")
-    written = [out / "episodes.csv", out / "episodes.json"]
-    if cfg.no_gif:
-        return written
-    states = jax.device_get(layouts[0])
-    env_params = jaxgrid.params_for_task(TASK)
-    for row in rows:
-        for kind, log in gif_choices(row.logs):
-            path = out / "gifs" / slug(row.label) / f"ep{log.episode:04d}_{kind}.gif"
-            write_gif(path, jax.tree.map(lambda a: a[log.episode], states), log, env_params)
-            written.append(path)
-    return written
-
-
 # --- main ----------------------------------------------------------------------------------
 
 
@@ -478,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"comma list of {', '.join(EXECUTORS)}, NAME=PATH for a checkpoint (default {DEFAULT_EXECUTORS})")
     p.add_argument("--model", action="append", default=[], metavar="PATH",
                    help="a user GGUF file: adds its rows for the LLM modes in --planner (verified if none); repeatable")
-    p.add_argument("--seed", type=int, default=ev.EVAL_SEED, help="eval seed (default: train/evaluate.py's)")
+    p.add_argument("--seed", type=int, default=EVAL_SEED, help="eval seed (default: train/evaluate.py's)")
     p.add_argument("--out", type=Path, default=Path("out/hierarchical"), help="per-episode CSV/JSON and GIFs")
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="one record per table row")
     p.add_argument("--max-replans", type=int, default=2, help="planner calls after the first per episode (default 2)")
@@ -530,7 +342,7 @@ def main(argv=None) -> int:
             print(f"# planner {spec.label}: skipped: {planner}", flush=True)
 
     env_params = jaxgrid.params_for_task(TASK)
-    layouts = ev.eval_layouts(env_params, ev.eval_keys(TASK, cfg.episodes, cfg.seed))
+    layouts = eval_layouts(env_params, eval_keys(TASK, cfg.episodes, cfg.seed))
     memos = {spec: {} for spec in specs}
     records, done_rows = [], []
     for row in rows:
@@ -556,7 +368,7 @@ def main(argv=None) -> int:
     print()
     print(format_attribution(records))
     if done_rows:
-        written = write_outputs(args.out, done_rows, layouts, cfg)
+        written = write_outputs(args.out, done_rows, layouts, env_params, cfg.seed, gifs=not cfg.no_gif)
         gifs = sum(p.suffix == ".gif" for p in written)
         print(f"\n# wrote {args.out}/episodes.csv, episodes.json and {gifs} GIFs under {args.out}/gifs")
     if args.json:

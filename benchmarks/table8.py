@@ -1,7 +1,7 @@
 """The paper's Tables 7-9 for the committed executors: every model on every subtask type.
 
     python benchmarks/table8.py                      # print the table (1000 episodes a cell)
-    python benchmarks/table8.py --write-readme       # ... and write it into README.md and checkpoints/README.md
+    python benchmarks/table8.py --write-docs         # ... and write it into docs/RESULTS.md and checkpoints/README.md
     python benchmarks/table8.py --episodes 200 --json out/table8.json
 
 Each cell is `train/evaluate.py`'s greedy evaluation of one checkpoint on one task's fixed
@@ -25,7 +25,7 @@ if str(ROOT) not in sys.path:  # `python benchmarks/table8.py`
     sys.path.insert(0, str(ROOT))
 
 from train import checkpoint as ckpt  # noqa: E402
-from train import evaluate as ev  # noqa: E402
+from train.evaluate import EVAL_SEED, evaluate  # noqa: E402
 
 CHECKPOINTS = ROOT / "checkpoints"
 SUBTASK_TASKS = ("goto_goal", "goto_object", "pickup", "toggle")
@@ -49,7 +49,8 @@ MODELS = {
     "distilled": ("Distilled (from All)", "all", dict(all=67)),
     "plan_tuned": ("Distilled + PPO on complex hand-overs (ours)", "all", {}),
 }
-README_MARKERS = ("<!-- table8:start -->", "<!-- table8:end -->")
+RESULTS = ROOT / "docs" / "RESULTS.md"
+RESULTS_MARKERS = ("<!-- table8:start -->", "<!-- table8:end -->")
 CKPT_MARKERS = ("<!-- checkpoints:start -->", "<!-- checkpoints:end -->")
 
 
@@ -59,7 +60,7 @@ def overall(rows: list[dict]) -> dict:
 
 
 def evaluate_cell(policy: str, task: str, episodes: int, checkpoint=None) -> dict:
-    report = ev.evaluate(policy, task, episodes, checkpoint)
+    report = evaluate(policy, task, episodes, checkpoint)
     row = overall(report["rows"])
     return dict(
         task=task, episodes=episodes,
@@ -139,7 +140,7 @@ def checkpoints_markdown(records: list[dict], episodes: int) -> str:
             f"{r['success_pct']:.1f} [{r['success_ci_pct'][0]:.1f}, {r['success_ci_pct'][1]:.1f}] | "
             f"{'' if paper is None else paper} | {o['mean_reward_x100']:.1f} |"
         )
-    return "\n".join(lines) + f"\n\n`train/evaluate.py` over {episodes} episodes (eval seed {ev.EVAL_SEED}), greedy."
+    return "\n".join(lines) + f"\n\n`train/evaluate.py` over {episodes} episodes (eval seed {EVAL_SEED}), greedy."
 
 
 def replace_between(path: Path, markers: tuple[str, str], body: str):
@@ -155,14 +156,15 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--models", default=",".join(list(MODELS) + ["complex"]), help="comma list of checkpoints/ names")
     p.add_argument("--json", default=None, metavar="PATH", help="write one record per (model, task) cell")
-    p.add_argument("--write-readme", action="store_true", help="replace the tables in README.md and checkpoints/README.md")
+    p.add_argument("--write-docs", "--write-readme", dest="write_docs", action="store_true",
+                   help="replace the tables in docs/RESULTS.md and checkpoints/README.md (--write-readme: the old name)")
     args = p.parse_args(argv)
     names = [n for n in args.models.split(",") if n]
     unknown = [n for n in names if n not in MODELS and n != "complex"]
     if unknown:
         p.error(f"unknown model(s) {', '.join(unknown)}; choose from {', '.join(list(MODELS) + ['complex'])}")
-    if args.write_readme and args.episodes != 1000:
-        p.error("--write-readme publishes 1000-episode numbers only")
+    if args.write_docs and args.episodes != 1000:
+        p.error("--write-docs publishes 1000-episode numbers only")
     records, skipped = run(names, args.episodes, log=lambda s: print(s, file=sys.stderr))
     table = table8_markdown(records, args.episodes)
     print(table)
@@ -171,10 +173,10 @@ def main(argv=None) -> int:
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(records, indent=1))
-    if args.write_readme:
-        replace_between(ROOT / "README.md", README_MARKERS, table)
+    if args.write_docs:
+        replace_between(RESULTS, RESULTS_MARKERS, table)
         replace_between(CHECKPOINTS / "README.md", CKPT_MARKERS, checkpoints_markdown(records, args.episodes))
-        print("wrote README.md and checkpoints/README.md")
+        print("wrote docs/RESULTS.md and checkpoints/README.md")
     return 0
 
 

@@ -22,13 +22,12 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import jax
-import numpy as np
 
 from jaxgrid.constants import DONE, NUM_ACTIONS
 from jaxgrid.env import reset, step
 from jaxgrid.missions import MISSIONS
 from jaxgrid.params import TASKS, EnvParams, params_for_task
-from jaxgrid.render import CAPTION_BG, MIN_TILE, episode_caption, render
+from jaxgrid.render import MIN_TILE, episode_caption, render, write_gif
 from jaxgrid.scene import describe
 
 COMMANDS = ("demo", "scene", "episode")
@@ -164,16 +163,12 @@ def _action(value, spec: str) -> int:
 # --- the commands -----------------------------------------------------------------------------
 
 
-def _write(path: Path, frames, **kwargs) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, frames, **kwargs)
-
-
 def write_scene(path: Path, params: EnvParams, seed: int, tile: int = 32, highlight: bool = True) -> str:
     """Generate the layout of `seed`, write its picture to `path` and return its scene text."""
     state, _ = jax.jit(reset)(jax.random.key(seed), params)
     caption = [f"mission: {MISSIONS[int(state.mission_id)]}", f"seed {seed}, {int(state.n_rooms)} room{'s' if int(state.n_rooms) > 1 else ''}"]
-    _write(path, render(state, params, tile=tile, highlight=highlight, caption=caption))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, render(state, params, tile=tile, highlight=highlight, caption=caption))
     return describe(state)
 
 
@@ -204,15 +199,7 @@ def write_episode(path: Path, params: EnvParams, seed: int, policy: Callable, po
         frames.append(render(state, params, tile=tile, highlight=highlight, caption=caption))
         if over:
             break
-    # captions differ in line count (the last frame says how it ended): extend each strip to the tallest
-    height = max(f.shape[0] for f in frames)
-    movie = np.empty((len(frames), height, frames[0].shape[1], 3), np.uint8)
-    movie[:] = CAPTION_BG
-    for i, frame in enumerate(frames):
-        movie[i, : frame.shape[0]] = frame
-    frames = movie
-    durations = [GIF_FRAME_MS] * (len(frames) - 1) + [GIF_LAST_FRAME_MS]
-    _write(path, frames, duration=durations, loop=0)
+    write_gif(path, frames, GIF_FRAME_MS, GIF_LAST_FRAME_MS)
     return {"frames": len(frames), "steps": len(frames) - 1, "return": total, "outcome": outcome}
 
 

@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
+from pathlib import Path
 
+import imageio.v3 as iio
 import jax
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
@@ -309,3 +311,24 @@ def render(
     if caption is not None:
         img = np.concatenate([img, _caption_strip(caption, img.shape[1], tile)], axis=0)
     return img
+
+
+# --- movies ---------------------------------------------------------------------------------
+
+
+def write_gif(path, frames: Sequence[np.ndarray], frame_ms: int = 200, last_frame_ms: int = 1500) -> int:
+    """Write `render` frames as a looping GIF at `path` (its folder is made); returns the frame count.
+
+    Captions differ in line count (the last frame usually says how the episode ended), so each
+    frame is extended with the caption background to the tallest; the last frame is held for
+    `last_frame_ms` so it can be read.
+    """
+    height = max(f.shape[0] for f in frames)
+    movie = np.empty((len(frames), height, frames[0].shape[1], 3), np.uint8)
+    movie[:] = CAPTION_BG
+    for i, frame in enumerate(frames):
+        movie[i, : frame.shape[0]] = frame
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, movie, duration=[frame_ms] * (len(frames) - 1) + [last_frame_ms], loop=0)
+    return len(frames)

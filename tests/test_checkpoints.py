@@ -46,3 +46,19 @@ def test_evaluate_reproduces_the_readme_number(name):
     got = next((r for r in report["rows"] if r["subtask"] == "overall"), report["rows"][0])
     assert float(row["lo"]) <= got["reward_x100"] <= float(row["hi"]), (got["reward_x100"], row)
     assert got["reward_ci"][0] <= float(row["mean"]) <= got["reward_ci"][1]
+
+
+@pytest.mark.parametrize("doc", ["docs/RESULTS.md", "checkpoints/README.md"])
+def test_table8_write_docs_rewrites_only_between_its_markers(doc, tmp_path):
+    """`benchmarks/table8.py --write-docs` targets: each holds its markers, and only the text between them changes."""
+    from benchmarks import table8
+
+    markers = {"docs/RESULTS.md": table8.RESULTS_MARKERS, "checkpoints/README.md": table8.CKPT_MARKERS}[doc]
+    assert {"docs/RESULTS.md": table8.RESULTS, "checkpoints/README.md": table8.CHECKPOINTS / "README.md"}[doc] == ROOT / doc
+    text = (ROOT / doc).read_text()
+    copy = tmp_path / "doc.md"
+    copy.write_text(text)
+    table8.replace_between(copy, markers, "NEW TABLE")
+    new = copy.read_text()
+    assert f"{markers[0]}\nNEW TABLE\n{markers[1]}" in new
+    assert new.split(markers[0])[0] == text.split(markers[0])[0] and new.split(markers[1])[1] == text.split(markers[1])[1]

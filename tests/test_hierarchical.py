@@ -7,8 +7,6 @@ benchmark runs in this process, as in tests/test_throughput_smoke.py).
 import dataclasses
 import importlib.util
 import json
-import pathlib
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +14,7 @@ import numpy as np
 import pytest
 
 import jaxgrid
+from benchmarks import hierarchical as bench
 from jaxgrid.build import build_state
 from jaxgrid.constants import DONE, GOAL, LEFT
 from jaxgrid.scene import Door, scene_from_state, scene_text
@@ -24,9 +23,9 @@ from planner.scene_io import canonical_text
 from planner.symbolic import SymbolicPlanner
 from planner.verify import verify
 from train import evaluate as ev
+from train.executors import oracle_policy
 from train.hierarchy import EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, Executor, LoopConfig, replay, run_hierarchical
 
-SCRIPT = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "hierarchical.py"
 PARAMS = jaxgrid.params_for_task("complex")
 E = 8
 
@@ -116,7 +115,7 @@ class CountingPlanner:
 
 
 def oracle():
-    return Executor("oracle", ev.oracle_policy)
+    return Executor("oracle", oracle_policy)
 
 
 # --- the loop ---------------------------------------------------------------------------------
@@ -240,19 +239,7 @@ def test_end_to_end_mode_is_the_training_semantics_of_evaluate():
 # --- the benchmark script -----------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("hierarchical_bench", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    try:
-        spec.loader.exec_module(module)
-        yield module
-    finally:
-        sys.modules.pop(spec.name, None)
-
-
-def test_benchmark_end_to_end(bench, tmp_path, capsys):
+def test_benchmark_end_to_end(tmp_path, capsys):
     planners = "symbolic"
     if importlib.util.find_spec("llama_cpp") is not None:
         from planner.models import ModelError, embedded_model_path
@@ -287,7 +274,7 @@ def test_benchmark_end_to_end(bench, tmp_path, capsys):
     assert len(list((out / "gifs").glob("*/ep*_success.gif"))) == n_planners
 
 
-def test_benchmark_rejects_unknown_names(bench, capsys):
+def test_benchmark_rejects_unknown_names(capsys):
     assert bench.main(["--planner", "gpt5"]) == 2
     assert bench.main(["--executor", "oracle=some/path"]) == 2
     assert "unknown planner 'gpt5'" in capsys.readouterr().err

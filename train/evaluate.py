@@ -9,6 +9,7 @@ eval seed (`EVAL_SEED`, folded with the task), never from a training pool, so ev
 and the oracle see the same layouts for a task. The model acts greedily (argmax of its
 logits). Intervals are 95%: the normal approximation (mean +- 1.96 s / sqrt(n)) for the
 mean reward (clipped to [0, 100]), the Wilson score interval for the success rate.
+The policies and checkpoint loading live in train/executors.py.
 """
 
 from __future__ import annotations
@@ -31,40 +32,17 @@ import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import checkpoint as ckpt
-from train.network import ActorCritic, NetworkConfig, init_params
-from train.oracle import oracle_action
+from train.cli import parse_rooms
+from train.executors import POLICIES, load_executor, oracle_policy, random_policy
+from train.executors import load_model, model_policy  # noqa: F401  (older callers import them from here)
+from train.hierarchy import Executor
 
 EVAL_SEED = 20_260_921
-POLICIES = ("model", "oracle", "random")
 
 
 def eval_keys(task: str, episodes: int, seed: int = EVAL_SEED) -> jax.Array:
     """The fixed episode keys of a task: the same layouts for every policy evaluated on it."""
     return jax.random.split(jax.random.fold_in(jax.random.key(seed), jaxgrid.TASKS.index(task)), episodes)
-
-
-# --- policies: (policy_params, env states (E,), stacked obs (E,), key) -> actions (E,) ----
-
-
-@functools.lru_cache(maxsize=None)
-def model_policy(config: NetworkConfig):
-    """Greedy (argmax) actions of the network; policy_params = (params, mission table)."""
-    model = ActorCritic(config)
-
-    def act(policy_params, state, obs, key):
-        params, table = policy_params
-        pi, _ = model.apply({"params": params}, obs, table)
-        return jnp.argmax(pi.logits, axis=-1).astype(jnp.int32)
-
-    return act
-
-
-def oracle_policy(policy_params, state, obs, key):
-    return jax.vmap(oracle_action)(state)
-
-
-def random_policy(policy_params, state, obs, key):
-    return jax.random.randint(key, state.step_count.shape, 0, jaxgrid.NUM_ACTIONS)
 
 
 # --- the episode loop ----------------------------------------------------------------
@@ -163,18 +141,6 @@ def format_table(rows: list[dict], header: str) -> str:
     return "\n".join(lines)
 
 
-def load_model(path) -> tuple[ActorCritic, dict, ckpt.Checkpoint]:
-    """The network and parameters of a checkpoint (built from the config stored with it)."""
-    peek = ckpt.load(path)
-    try:
-        config = NetworkConfig.from_dict(peek.config["network"])
-    except (TypeError, ValueError) as e:
-        raise ckpt.CheckpointError(f"checkpoint at {peek.path} has an unreadable network config: {e}") from None
-    model, like = init_params(jax.random.key(0), config)
-    restored = ckpt.load(peek.path, params_like=like)
-    return model, restored.params, restored
-
-
 def evaluate(
     policy: str, task: str, episodes: int = 1000, checkpoint=None, seed: int = EVAL_SEED,
     env_params: jaxgrid.EnvParams | None = None,
@@ -186,19 +152,12 @@ def evaluate(
     if policy == "model":
         if checkpoint is None:
             raise ValueError("--policy model needs a checkpoint path")
-        model, params, restored = load_model(checkpoint)  # before any compiling: a bad path fails fast
-    layouts = eval_layouts(env_params, eval_keys(task, episodes, seed))
-    meta = dict(policy=policy, task=task, episodes=episodes, eval_seed=seed)
-    key = jax.random.key(seed)
-    if policy == "model":
-        table = jax.jit(lambda p: model.apply({"params": p}, method=ActorCritic.mission_table))(params)
-        result = run_episodes(model_policy(model.config), (params, table), env_params, layouts, key)
-        meta.update(checkpoint=str(restored.path), trained_env_steps=restored.meta["env_steps"],
-                    trained_task=restored.config.get("ppo", {}).get("task"))  # fmt: skip
-    elif policy == "oracle":
-        result = run_episodes(oracle_policy, None, env_params, layouts, key)
+        executor, source = load_executor("model", checkpoint)  # before the episode loop compiles: a bad path fails fast
     else:
-        result = run_episodes(random_policy, None, env_params, layouts, key)
+        executor, source = Executor(policy, oracle_policy if policy == "oracle" else random_policy), {}
+    layouts = eval_layouts(env_params, eval_keys(task, episodes, seed))
+    meta = dict(policy=policy, task=task, episodes=episodes, eval_seed=seed, **source)
+    result = run_episodes(executor.policy, executor.params, env_params, layouts, jax.random.key(seed))
     return dict(meta, rows=summarize(result), raw={k: np.asarray(v).tolist() for k, v in result.items()})
 
 
@@ -209,7 +168,8 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--policy", choices=POLICIES, default="model")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="eval seed (keep the default to compare with reported numbers)")
-    p.add_argument("--rooms", default=None, help="room counts, e.g. 1 or 2,3,4 (default: the task's)")
+    p.add_argument("--rooms", type=parse_rooms, default=None, metavar="N[,N...]",
+                   help="room counts, e.g. 1 or 2,3,4 (default: the task's)")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the rows and per-episode results here")
     args = p.parse_args(argv)
     if args.episodes <= 0:
@@ -222,7 +182,7 @@ def main(argv=None) -> int:
             task = ckpt.load(args.checkpoint).config.get("ppo", {}).get("task")
             if task not in jaxgrid.TASKS:
                 raise ValueError(f"checkpoint {args.checkpoint} does not name its task; pass --task")
-        overrides = {} if args.rooms is None else {"room_counts": tuple(int(r) for r in args.rooms.split(","))}
+        overrides = {} if args.rooms is None else {"room_counts": args.rooms}
         env_params = jaxgrid.params_for_task(task, **overrides)
         report = evaluate(args.policy, task, args.episodes, args.checkpoint, args.seed, env_params)
     except (ckpt.CheckpointError, ValueError) as e:

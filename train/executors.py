@@ -1,0 +1,83 @@
+"""Executors: a checkpoint or a name turned into the batched policy the eval and plan loops run.
+
+A policy is a hashable function (policy_params, env states (E,), stacked obs (E,), key) ->
+actions (E,) int32; an `Executor` (train/hierarchy.py) pairs one with its parameters.
+train/evaluate.py plays them on fixed eval episodes, train/hierarchy.py under a planner,
+and benchmarks/ build theirs here (`make_executor`).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+import jaxgrid
+from train import checkpoint as ckpt
+from train.hierarchy import Executor
+from train.network import ActorCritic, NetworkConfig, init_params
+from train.oracle import oracle_action
+
+POLICIES = ("model", "oracle", "random")
+
+
+# --- policies: (policy_params, env states (E,), stacked obs (E,), key) -> actions (E,) ----
+
+
+@functools.lru_cache(maxsize=None)
+def model_policy(config: NetworkConfig):
+    """Greedy (argmax) actions of the network; policy_params = (params, mission table)."""
+    model = ActorCritic(config)
+
+    def act(policy_params, state, obs, key):
+        params, table = policy_params
+        pi, _ = model.apply({"params": params}, obs, table)
+        return jnp.argmax(pi.logits, axis=-1).astype(jnp.int32)
+
+    return act
+
+
+def oracle_policy(policy_params, state, obs, key):
+    """The breadth-first-search expert of train/oracle.py on the true state: a perfect executor."""
+    return jax.vmap(oracle_action)(state)
+
+
+def random_policy(policy_params, state, obs, key):
+    return jax.random.randint(key, state.step_count.shape, 0, jaxgrid.NUM_ACTIONS)
+
+
+# --- checkpoints -------------------------------------------------------------------------
+
+
+def load_model(path) -> tuple[ActorCritic, dict, ckpt.Checkpoint]:
+    """The network and parameters of a checkpoint (built from the config stored with it)."""
+    peek = ckpt.load(path)
+    try:
+        config = NetworkConfig.from_dict(peek.config["network"])
+    except (TypeError, ValueError) as e:
+        raise ckpt.CheckpointError(f"checkpoint at {peek.path} has an unreadable network config: {e}") from None
+    model, like = init_params(jax.random.key(0), config)
+    restored = ckpt.load(peek.path, params_like=like)
+    return model, restored.params, restored
+
+
+def load_executor(name: str, path) -> tuple[Executor, dict]:
+    """The greedy executor of a checkpoint and its metadata (checkpoint path, trained env steps
+    and task). Raises `train.checkpoint.CheckpointError` when the checkpoint cannot be read."""
+    model, params, restored = load_model(path)
+    table = jax.jit(lambda p: model.apply({"params": p}, method=ActorCritic.mission_table))(params)
+    meta = dict(checkpoint=str(restored.path), trained_env_steps=restored.meta.get("env_steps"),
+                trained_task=restored.config.get("ppo", {}).get("task"))  # fmt: skip
+    return Executor(name, model_policy(model.config), (params, table)), meta
+
+
+def make_executor(name: str, path: str | None) -> tuple[Executor | None, dict | str]:
+    """"oracle" (no checkpoint) or a checkpoint's executor -> (Executor, metadata), or
+    (None, "skipped: <reason>") when the checkpoint cannot be loaded."""
+    if name == "oracle":
+        return Executor("oracle", oracle_policy), dict(checkpoint=None)
+    try:
+        return load_executor(name, path)
+    except ckpt.CheckpointError as err:
+        return None, f"skipped: {err}"
