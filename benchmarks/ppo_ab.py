@@ -1,15 +1,18 @@
-"""Paired A/B of our PPO update: train/ppo.py at a git ref (the baseline) against the working tree's.
+"""Paired A/B of our PPO update: the PPO modules at a git ref (the baseline) against the working tree's.
 
     python benchmarks/ppo_ab.py --baseline HEAD~1                  # task all, 16 alternating rounds
     python benchmarks/ppo_ab.py --baseline main --task goto_goal --reps 12 --json ab.json
+    python benchmarks/ppo_ab.py --baseline HEAD~1 --also train/network.py   # the ref's network too
 
 Why paired: this shared machine's speed drifts by up to 2x within an hour, so two benchmark
 runs minutes apart cannot resolve a 5-10% change. Here both versions are compiled in one
-process and their whole updates (rollout, learning epochs, pool refresh, timed as
-benchmarks/throughput.py times them) alternate, round after round; the claim is the ratio
-of the medians. By default only train/ppo.py comes from the ref and everything it imports
-(jaxgrid, train.network, ...) is the working tree's; `--files` names more of the ref's modules
-(e.g. `--files train/network.py train/ppo.py`), which the ref's ppo.py then imports instead.
+process and their whole updates (rollout, learning epochs, pool refresh, timed by
+train/ppo_timing.py as benchmarks/throughput.py times them) alternate, round after round; the
+claim is the ratio of the medians. By default the ref's PPO modules (train/ppo.py, and at refs
+after the split train/ppo_config.py, ppo_algorithm.py and ppo_update.py) come from the ref and
+everything else they import (jaxgrid, train.network, ...) is the working tree's; `--also` names
+more of the ref's modules, loaded first, which the ref's PPO modules then import instead
+(`--files` gives the whole list by hand, ending with train/ppo.py).
 On the CPU it runs sharded over 2 host devices, as training does (it re-executes itself with
 XLA_FLAGS set, as throughput.py's PPO rows do).
 """
@@ -20,22 +23,35 @@ import argparse
 import json
 import os
 import re
-import statistics
 import subprocess
 import sys
-import time
 import types
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+if __package__ in (None, ""):  # `python benchmarks/ppo_ab.py`: make the repository root importable
+    sys.path.insert(0, str(ROOT))
+
+from train.ppo_timing import compile_phases, median_phases, timed_update  # noqa: E402
+
 CHILD_ENV = "JAXGRID_PPO_AB_CHILD"
-PHASES = ("rollout_s", "learn_s", "refresh_s")
+# train/ppo.py was one module until the split; after it, these (in import order) make up PPO
+PPO_MODULES = ("train/ppo_config.py", "train/ppo_algorithm.py", "train/ppo_update.py", "train/ppo.py")
 
 
-def load_at(ref: str, files=("train/ppo.py",), root: Path = ROOT):
-    """The modules `files` (paths like train/ppo.py) as they were at git `ref`, each imported as a module of its
-    own, in the order given: while one is executed, the ones before it stand in for their dotted names
-    (train.network ...), so its imports see the ref's versions. Returns the last one (the ppo module)."""
+def ref_files(ref: str, root: Path = ROOT) -> tuple[str, ...]:
+    """The PPO modules that exist at git `ref`, in import order (just train/ppo.py before the split)."""
+    exists = [subprocess.run(["git", "cat-file", "-e", f"{ref}:{path}"], cwd=root, capture_output=True).returncode == 0
+              for path in PPO_MODULES]  # fmt: skip
+    return tuple(path for path, ok in zip(PPO_MODULES, exists) if ok) or ("train/ppo.py",)
+
+
+def load_at(ref: str, files=None, root: Path = ROOT):
+    """The modules `files` (paths like train/ppo.py; default `ref_files(ref)`) as they were at git `ref`, each
+    imported as a module of its own, in the order given: while one is executed, the ones before it stand in for
+    their dotted names (train.network ...), so its imports see the ref's versions. Returns the last one (the ppo
+    module)."""
+    files = ref_files(ref, root) if files is None else files
     module = None
     replaced = {}
     try:
@@ -68,46 +84,28 @@ def _prepare(ppo, task: str, num_envs: int, num_steps: int, num_devices: int, se
     fns = ppo.make_update(cfg, ppo.make_mesh(num_devices))
     runner = fns.init_runner(jax.random.key(seed))
     runner = jax.device_put(runner, fns.shardings(runner))
-    rollout = jax.jit(fns.rollout).lower(runner).compile()
-    out = jax.block_until_ready(rollout(runner))
-    learn = jax.jit(fns.learn).lower(*out[:4]).compile()
-    runner = jax.block_until_ready(fns.refresh_runner(learn(*out[:4])[0]))
+    rollout, learn, runner = compile_phases(fns, runner)
     return fns, rollout, learn, runner
 
 
-def _timed_update(fns, rollout, learn, runner):
-    """One update -> (runner, the seconds of each phase)."""
-    import jax
-
-    t0 = time.perf_counter()
-    runner, traj, adv, ret, _ = jax.block_until_ready(rollout(runner))
-    t1 = time.perf_counter()
-    runner, _ = jax.block_until_ready(learn(runner, traj, adv, ret))
-    t2 = time.perf_counter()
-    runner = jax.block_until_ready(fns.refresh_runner(runner))
-    return runner, dict(rollout_s=t1 - t0, learn_s=t2 - t1, refresh_s=time.perf_counter() - t2)
-
-
 def compare(baseline_ref: str, *, task: str = "all", reps: int = 16, num_envs: int = 1024, num_steps: int = 16,
-            num_devices: int = 2, seed: int = 0, files=("train/ppo.py",)) -> list[dict]:
+            num_devices: int = 2, seed: int = 0, files=None) -> list[dict]:
     """One record per version (baseline first): median phase times, env-steps/s, ratio to the baseline."""
     from train import ppo as current
 
     versions = {baseline_ref: load_at(baseline_ref, files), "working tree": current}
     states = {name: _prepare(mod, task, num_envs, num_steps, num_devices, seed) for name, mod in versions.items()}
-    times = {name: {p: [] for p in PHASES} for name in states}
+    times: dict[str, list[dict]] = {name: [] for name in states}
     for _ in range(reps):
         for name, (fns, rollout, learn, runner) in states.items():  # alternating, so drift hits both alike
-            runner, phases = _timed_update(fns, rollout, learn, runner)
+            runner, phases = timed_update(fns, rollout, learn, runner)
             states[name] = (fns, rollout, learn, runner)
-            for phase, dt in phases.items():
-                times[name][phase].append(dt)
+            times[name].append(phases)
     records = []
-    for name, phases in times.items():
-        med = {p: statistics.median(v) for p, v in phases.items()}
-        update_s = sum(med.values())
+    for name, samples in times.items():
+        med = median_phases(samples)
         records.append(dict(version=name, task=task, envs=num_envs, steps=num_steps, devices=num_devices, reps=reps,
-                            **med, update_s=update_s, steps_per_s=num_envs * num_steps / update_s))
+                            **med, steps_per_s=num_envs * num_steps / med["update_s"]))
     for r in records:
         r["x_baseline"] = records[0]["update_s"] / r["update_s"]
     return records
@@ -126,9 +124,12 @@ def print_table(records: list[dict]) -> None:
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--baseline", required=True, help="git ref whose train/ppo.py is the baseline, e.g. HEAD~1")
-    p.add_argument("--files", nargs="+", default=["train/ppo.py"], metavar="PATH",
-                   help="the ref's modules to use, imported in this order; the last must be train/ppo.py")
+    p.add_argument("--baseline", required=True, help="git ref whose PPO modules are the baseline, e.g. HEAD~1")
+    p.add_argument("--also", nargs="+", default=[], metavar="PATH",
+                   help="more of the ref's modules, loaded before its PPO modules (e.g. train/network.py)")
+    p.add_argument("--files", nargs="+", default=None, metavar="PATH",
+                   help="the ref's modules by hand, imported in this order; the last must be train/ppo.py "
+                        "(default: --also, then the ref's PPO modules)")
     p.add_argument("--task", default="all")
     p.add_argument("--reps", type=int, default=16, help="alternating rounds (each times one update per version)")
     p.add_argument("--envs", type=int, default=1024)
@@ -145,12 +146,12 @@ def main(argv=None) -> int:
         # the host device count is fixed when JAX starts: run again with it set
         env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(), **{CHILD_ENV: "1"})
         return subprocess.call([sys.executable, __file__, *(sys.argv[1:] if argv is None else argv)], env=env)
-    sys.path.insert(0, str(ROOT))
     try:
-        if args.files[-1] != "train/ppo.py":
-            raise ValueError(f"--files must end with train/ppo.py (the update under test), got {args.files[-1]}")
+        files = args.files or [*args.also, *ref_files(args.baseline)]
+        if files[-1] != "train/ppo.py":
+            raise ValueError(f"--files must end with train/ppo.py (the update under test), got {files[-1]}")
         records = compare(args.baseline, task=args.task, reps=args.reps, num_envs=args.envs, num_steps=args.steps,
-                          num_devices=args.devices, files=tuple(args.files))
+                          num_devices=args.devices, files=tuple(files))
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -263,7 +263,7 @@ def test_distillation_raises_agreement_well_above_chance(tmp_path, teachers, dat
     # the kept checkpoint is the best by loss (no held-out split: the training loss) and loads for evaluation
     _, params, restored = ev.load_model(tmp_path / "run")
     assert restored.meta["epoch"] == result["best_epoch"]
-    assert restored.config["ppo"]["task"] == "all" and NetworkConfig.from_dict(restored.config["network"]) == TINY_NET
+    assert ckpt.trained_task(restored.config) == "all" and NetworkConfig.from_dict(restored.config["network"]) == TINY_NET
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(result["params"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     print(f"KL {loss0:.3f} -> {loss1:.3f}, agreement {agree0:.3f} -> {agree1:.3f} (majority {majority:.3f})")
@@ -303,7 +303,7 @@ def test_cli_end_to_end_with_dagger(tmp_path, teacher_dirs):
     assert summary["rounds"][1]["samples"] > summary["teacher_dataset"]["samples"]
     assert set(summary["rounds"][1]["learner_rollouts"]) >= set(KIND_NAMES)
     _, _, best = ev.load_model(out)  # what `train/evaluate.py OUT` reads: the best of the last round
-    assert best.meta["round"] == 1 and best.config["ppo"]["task"] == "all"
+    assert best.meta["round"] == 1 and ckpt.trained_task(best.config) == "all"
     last = ckpt.load(out / "last")
     assert last.meta["round"] == 1 and last.meta["epoch"] == 2
     assert D.main(args) == 2  # the run directory is not overwritten

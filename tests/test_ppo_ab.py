@@ -1,42 +1,50 @@
-"""benchmarks/ppo_ab.py: loading train/ppo.py (and the modules it imports) from a git ref, and its errors
-(the timing itself is a script)."""
+"""benchmarks/ppo_ab.py: loading the PPO modules from a git ref (before and after the split of
+train/ppo.py), and its errors (the timing itself is a script)."""
 
 from __future__ import annotations
 
-import importlib.util
 import pathlib
 import subprocess
+import sys
 
 import pytest
 
-from train import network, ppo
+from benchmarks import ppo_ab
+from train import network, ppo, ppo_update
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-# benchmarks/ is a folder of scripts, not a package: load the script by path
-_spec = importlib.util.spec_from_file_location("ppo_ab", ROOT / "benchmarks" / "ppo_ab.py")
-ppo_ab = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(ppo_ab)
-
 IN_GIT = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True).returncode == 0
+BEFORE_SPLIT = "e869bde"  # the last commit with train/ppo.py as one module
+HAS_BEFORE_SPLIT = IN_GIT and subprocess.run(
+    ["git", "cat-file", "-e", f"{BEFORE_SPLIT}:train/ppo.py"], cwd=ROOT, capture_output=True
+).returncode == 0
 
 
 @pytest.mark.skipif(not IN_GIT, reason="needs a git checkout")
 def test_ppo_at_a_ref_is_its_own_module():
+    assert ppo_ab.ref_files("HEAD") == ppo_ab.PPO_MODULES
     old = ppo_ab.load_at("HEAD")
     assert old is not ppo and old.__name__ == "train_ppo_at_HEAD"
     assert old.make_update is not ppo.make_update  # its own cache, so both versions compile
+    assert old.make_update.__module__ == "train_ppo_update_at_HEAD"  # the ref's update, not the working tree's
     assert old.PPOConfig(task="toggle").task == "toggle"
-    assert old.ActorCritic is network.ActorCritic  # by default only ppo.py comes from the ref
+    assert sys.modules["train.ppo_update"] is ppo_update  # the working tree's again for everyone else
+
+
+@pytest.mark.skipif(not HAS_BEFORE_SPLIT, reason="needs the git history before the split")
+def test_a_ref_before_the_split_loads_its_one_module():
+    assert ppo_ab.ref_files(BEFORE_SPLIT) == ("train/ppo.py",)
+    old = ppo_ab.load_at(BEFORE_SPLIT)
+    assert old.make_update.__module__ == f"train_ppo_at_{BEFORE_SPLIT}"
+    assert old.ActorCritic is network.ActorCritic  # only ppo.py comes from the ref
 
 
 @pytest.mark.skipif(not IN_GIT, reason="needs a git checkout")
 def test_the_refs_network_is_what_its_ppo_imports():
-    import sys
-
-    old = ppo_ab.load_at("HEAD", ("train/network.py", "train/ppo.py"))
-    assert old.ActorCritic is not network.ActorCritic
-    assert old.ActorCritic.__module__ == "train_network_at_HEAD"
-    assert sys.modules["train.network"] is network  # the working tree's again for everyone else
+    old = ppo_ab.load_at("HEAD", ("train/network.py", *ppo_ab.PPO_MODULES))
+    assert sys.modules["train_ppo_update_at_HEAD"].ActorCritic.__module__ == "train_network_at_HEAD"
+    assert old.NetworkConfig is not network.NetworkConfig
+    assert sys.modules["train.network"] is network
 
 
 def test_unknown_ref_is_a_clear_error(capsys):

@@ -139,6 +139,22 @@ def test_ppo_cli_resume_and_out_errors(tmp_path, state, capsys):
     assert "is a 'toggle' run, not 'pickup'" in capsys.readouterr().err
     assert ppo.main(["--task", "toggle", "--init-from", str(tmp_path / "nope"), "--out", str(tmp_path / "x")]) == 2
     assert f"no checkpoint at {tmp_path / 'nope'}" in capsys.readouterr().err
+    # --resume keeps the saved config: a flag that would change it is refused, one that repeats it is not
+    assert ppo.main(["--task", "toggle", "--out", str(tmp_path / "used"), "--resume", "--lr-init", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "these flags would change it: --lr-init 0.1" in err and "only --steps" in err
+    cfg = ppo.resumed_config(*ppo.parse_args(["--task", "toggle", "--resume", "--num-envs", "64", "--steps", "99"]),
+                             tmp_path / "used")  # fmt: skip
+    assert cfg == CFG.replace(total_steps=99)
+
+
+def test_bad_sizes_are_errors_not_defaults(tmp_path, capsys):
+    for flags, message in ((["--steps", "0"], "total_steps must be positive"),
+                           (["--num-envs", "-4"], "num_envs must be positive"),
+                           (["--start-fraction", "1.5"], "start_fraction must be in (0, 1]")):  # fmt: skip
+        assert ppo.main(["--task", "toggle", "--out", str(tmp_path / "x"), *flags]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("script", ["train/ppo.py", "train/evaluate.py"])

@@ -46,6 +46,8 @@ def _number_list(kind: type) -> Callable[[str], tuple]:
 def _parser_for(field: dataclasses.Field, hint) -> dict:
     """argparse keyword arguments that parse one field's values."""
     meta = field.metadata
+    if "items" in meta:  # KIND=X items, converted as a whole
+        return dict(nargs="+", action=_ItemsAction, convert=meta["items"])
     if "parse" in meta:
         return dict(type=meta["parse"])
     if field.name == "room_counts":
@@ -59,6 +61,20 @@ def _parser_for(field: dataclasses.Field, hint) -> dict:
         kind = typing.get_args(hint)[0]
         return dict(type=_number_list(kind), metavar=f"{kind.__name__.upper()}[,...]")
     return dict(type=hint, metavar={int: "N", float: "X"}.get(hint, "TEXT"))  # int, float, str
+
+
+class _ItemsAction(argparse.Action):
+    """Converts the flag's list of items with the field's `items` function; its ValueError is a usage error."""
+
+    def __init__(self, *args, convert, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.convert = convert
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        try:
+            setattr(namespace, self.dest, self.convert(values))
+        except ValueError as e:
+            parser.error(str(e))
 
 
 @dataclasses.dataclass(frozen=True)

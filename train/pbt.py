@@ -5,30 +5,11 @@
     python train/ppo.py --task goto_goal --hparams runs/pbt-goto_goal/best_hparams.json   # retrain with the result
 
 P agents, each a whole PPO run with its own envs, parameters, optimiser state and
-hyperparameters, train together: one jitted call applies train/ppo.py's update vmapped
-over the agent axis, and the agents are sharded over a 1-D mesh of all devices (of all
-processes after `jax.distributed`, see train/distributed.py). `--steps` counts env steps
-summed over the population, so a population and a single run compare at equal compute.
-
-Every `--interval` updates each agent is scored by its mean return over its last 100
-training episodes (an agent copied less than 100 episodes ago keeps its donor's score), and
-- exploit (truncation selection): each agent of the bottom quarter takes the parameters,
-  optimiser state and hyperparameters of a random agent of the top quarter;
-- explore, `--proposal pbt` (Jaderberg et al. 2017): each copied hyperparameter is
-  multiplied by 0.8 or 1.25 and clipped to its range, or with probability 0.25 redrawn from
-  the search space (categorical ones only redrawn);
-- explore, `--proposal pb2` (Parker-Holder et al. 2020, what the original used through
-  Hydra): the copied agents' continuous hyperparameters maximise a GP-UCB acquisition, the
-  Gaussian process (scikit-learn) fitted on (time, hyperparameters) -> each agent's change
-  of score over each past interval; several picks in one round are kept apart by adding each
-  pick to the data at its predicted mean (the "kriging believer"); categorical
-  hyperparameters follow the pbt rule.
-
-Search space: the original's (paper Table A1, `SEARCH_SPACE`) for every hyperparameter that
-leaves the program's shapes alone. Its minibatch size, rollout length and epoch count would
-change array shapes and loop lengths inside the shared program, so they are the same for
-the whole population (`--minibatches`, `--num-steps`, `--epochs`). Agent 0 starts from
-the defaults (SPEC Part B 4), the others from draws of the space.
+hyperparameters, train together: train/ppo_update.py's update vmapped over the agent axis,
+the agents sharded over a 1-D mesh of all devices. `--steps` counts env steps summed over the
+population. Every `--interval` updates the bottom quarter copies the top quarter (exploit) and
+perturbs (`--proposal pbt`) or GP-UCB-proposes (`pb2`) its hyperparameters (explore):
+train/pbt_search.py, and docs/DESIGN.md, "Population-based training", for the reasons.
 
 Output in --out: curve.csv (per update: every agent's mean return), population.csv (per
 interval and agent: score, donor, hyperparameters for the next interval), population.png,
@@ -43,12 +24,10 @@ import csv
 import dataclasses
 import functools
 import json
-import math
 import os
 import shutil
 import sys
 import time
-import warnings
 from pathlib import Path
 
 if __package__ in (None, ""):  # `python train/pbt.py`: make the repository root importable
@@ -60,172 +39,19 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-import jaxgrid
 from train import checkpoint as ckpt
-from train import curves, distributed
-from train import ppo
-from train.ppo import HYPER_FIELDS, Hyperparams, PPOConfig
-
-# --- the search space (paper Table A1) ----------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class Range:
-    low: float
-    high: float
-    log: bool = False
+from train import cli, curves, distributed
+from train.pbt_search import (  # noqa: F401  (re-exported: the search's names are part of this module's API)
+    CONTINUOUS, SEARCH_SPACE, Choice, Range, _dtype, _exploit_explore, _from_unit, _unit, copy_agents,
+    initial_hparams, pb2_propose, perturb, sample_hparams, select_donors,
+)  # fmt: skip
+from train.ppo_config import HYPER_FIELDS, Hyperparams, PPOConfig
+from train.ppo_update import RECENT, Runner, make_mesh, make_update
+from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
 
 
-@dataclasses.dataclass(frozen=True)
-class Choice:
-    values: tuple
-
-
-SEARCH_SPACE: dict[str, Range | Choice] = {
-    "lr_init": Range(1e-6, 1e-2, log=True),
-    "lr_final": Range(1e-6, 1e-2, log=True),
-    "gamma": Range(0.8, 0.9997),
-    "gae_lambda": Range(0.9, 1.0),
-    "clip_eps": Choice((0.1, 0.2, 0.3)),
-    "clip_vf": Range(0.0, 1.0),
-    "normalize_advantage": Choice((True, False)),
-    "ent_coef": Range(1e-4, 0.1),
-    "vf_coef": Range(0.5, 1.0),
-    "max_grad_norm": Range(0.1, 1.0),
-}
-assert set(SEARCH_SPACE) == set(HYPER_FIELDS)
-CONTINUOUS = tuple(name for name, dim in SEARCH_SPACE.items() if isinstance(dim, Range))
-
-
-def _dtype(name):
-    return jnp.bool_ if name == "normalize_advantage" else jnp.float32
-
-
-def _draw(key, dim: Range | Choice, n: int):
-    if isinstance(dim, Choice):
-        return jnp.asarray(dim.values)[jax.random.randint(key, (n,), 0, len(dim.values))]
-    if dim.log:
-        return jnp.exp(jax.random.uniform(key, (n,), minval=math.log(dim.low), maxval=math.log(dim.high)))
-    return jax.random.uniform(key, (n,), minval=dim.low, maxval=dim.high)
-
-
-def sample_hparams(key, n: int, space=SEARCH_SPACE) -> Hyperparams:
-    """n independent draws from the search space (log-uniform where the range is logarithmic)."""
-    keys = jax.random.split(key, len(HYPER_FIELDS))
-    return Hyperparams(**{name: _draw(k, space[name], n).astype(_dtype(name)) for name, k in zip(HYPER_FIELDS, keys)})
-
-
-def initial_hparams(key, population: int, defaults: PPOConfig, space=SEARCH_SPACE) -> Hyperparams:
-    """Agent 0 on the defaults, the rest drawn from the space."""
-    drawn = sample_hparams(key, population, space)
-    default = Hyperparams.from_config(defaults)
-    return jax.tree.map(lambda d, x: x.at[0].set(jnp.asarray(d, x.dtype)), default, drawn)
-
-
-# --- exploit and explore (pure, jittable) ------------------------------------------------
-
-
-def select_donors(key, scores: jax.Array, num_replaced: int):
-    """Truncation selection -> (source (P,) int: the agent each agent copies, itself if kept;
-    replaced (P,) bool). The `num_replaced` lowest scores copy uniformly drawn agents among
-    the `num_replaced` highest."""
-    n = scores.shape[0]
-    order = jnp.argsort(scores)  # ascending
-    bottom, top = order[:num_replaced], order[n - num_replaced :]
-    donors = top[jax.random.randint(key, (num_replaced,), 0, num_replaced)]
-    source = jnp.arange(n).at[bottom].set(donors)
-    replaced = jnp.zeros(n, bool).at[bottom].set(True)
-    return source, replaced
-
-
-def copy_agents(runners: ppo.Runner, hps: Hyperparams, source: jax.Array, replaced: jax.Array):
-    """Every agent takes its source's parameters, optimiser state and hyperparameters; its
-    envs stay its own, and a replaced agent's recent-episode buffer restarts (its next score
-    must be the copied weights' own)."""
-    take = lambda x: x[source]  # noqa: E731
-    runners = runners.replace(
-        params=jax.tree.map(take, runners.params),
-        opt_state=jax.tree.map(take, runners.opt_state),
-        recent_count=jnp.where(replaced, 0, runners.recent_count),
-    )
-    return runners, jax.tree.map(take, hps)
-
-
-def perturb(key, hps: Hyperparams, mask: jax.Array, resample_p: float = 0.25, factors=(0.8, 1.25), space=SEARCH_SPACE):
-    """PBT's explore on the agents in `mask`: each continuous value times a random factor,
-    clipped to its range, or with probability `resample_p` redrawn; each categorical one
-    redrawn with that probability. Agents outside `mask` are untouched."""
-    n = mask.shape[0]
-    out = {}
-    for i, name in enumerate(HYPER_FIELDS):
-        k_res, k_fac, k_draw = jax.random.split(jax.random.fold_in(key, i), 3)
-        dim, x = space[name], getattr(hps, name)
-        drawn = _draw(k_draw, dim, n).astype(x.dtype)
-        redraw = jax.random.uniform(k_res, (n,)) < resample_p
-        if isinstance(dim, Range):
-            factor = jnp.asarray(factors, x.dtype)[jax.random.randint(k_fac, (n,), 0, len(factors))]
-            moved = jnp.clip(x * factor, dim.low, dim.high)
-        else:
-            moved = x
-        out[name] = jnp.where(mask, jnp.where(redraw, drawn, moved), x)
-    return Hyperparams(**out)
-
-
-def _exploit_explore(key, runners, hps, scores, num_replaced: int, resample_p: float):
-    k_sel, k_exp = jax.random.split(key)
-    source, replaced = select_donors(k_sel, scores, num_replaced)
-    runners, hps = copy_agents(runners, hps, source, replaced)
-    return runners, perturb(k_exp, hps, replaced, resample_p), source, replaced
-
-
-# --- PB2's proposal (host side) -----------------------------------------------------------
-
-
-def _unit(name: str, x):
-    dim = SEARCH_SPACE[name]
-    f = np.log if dim.log else (lambda v: v)
-    return (f(np.asarray(x, np.float64)) - f(dim.low)) / (f(dim.high) - f(dim.low))
-
-
-def _from_unit(name: str, u):
-    dim = SEARCH_SPACE[name]
-    if dim.log:
-        return float(np.exp(math.log(dim.low) + u * (math.log(dim.high) - math.log(dim.low))))
-    return float(dim.low + u * (dim.high - dim.low))
-
-
-def pb2_propose(history: list[dict], t_now: float, count: int, rng: np.random.Generator, kappa: float = 2.0,
-                candidates: int = 2000) -> list[dict]:
-    """`count` settings of the continuous hyperparameters by GP-UCB (PB2).
-
-    history: one record per agent per past interval, {"t": time (env steps) at the interval's
-    end, "hp": {name: value used in it}, "gain": score at its end minus at its start}. The GP
-    (scaled RBF with one length scale per input + white noise, normalised targets) is fitted
-    on (t, hyperparameters in [0, 1]) -> gain; candidates are uniform in the unit cube, at t_now."""
-    from sklearn.exceptions import ConvergenceWarning
-    from sklearn.gaussian_process import GaussianProcessRegressor
-    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
-
-    t_scale = max(max(r["t"] for r in history), t_now, 1.0)
-    x = np.array([[r["t"] / t_scale] + [_unit(n, r["hp"][n]) for n in CONTINUOUS] for r in history])
-    y = np.array([r["gain"] for r in history], np.float64)
-    dims = x.shape[1]
-    kernel = ConstantKernel(1.0, (1e-3, 1e3)) * RBF(np.ones(dims), (1e-2, 1e2)) + WhiteKernel(1e-2, (1e-6, 1.0))
-    cand = np.concatenate([np.full((candidates, 1), t_now / t_scale), rng.uniform(size=(candidates, dims - 1))], axis=1)
-    picks = []
-    for _ in range(count):
-        gp = GaussianProcessRegressor(kernel, normalize_y=True, n_restarts_optimizer=1, random_state=int(rng.integers(1 << 31)))
-        with warnings.catch_warnings():  # an irrelevant input's length scale runs to its bound: expected, not a failure
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            gp.fit(x, y)
-        mean, std = gp.predict(cand, return_std=True)
-        best = int(np.argmax(mean + kappa * std))
-        picks.append({n: _from_unit(n, cand[best, i + 1]) for i, n in enumerate(CONTINUOUS)})
-        x, y = np.vstack([x, cand[best]]), np.append(y, mean[best])  # kriging believer
-    return picks
-
-
-# --- the run ------------------------------------------------------------------------------
+def _field(default, help: str, **meta):
+    return dataclasses.field(default=default, metadata=dict(help=help, **meta))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,11 +59,11 @@ class PBTConfig:
     """One population run; `ppo` is every agent's config (its total_steps is per agent)."""
 
     ppo: PPOConfig
-    population: int = 8
-    interval: int = 20  # updates between exploit/explore rounds
-    replace_fraction: float = 0.25
-    resample_p: float = 0.25
-    proposal: str = "pbt"  # or "pb2"
+    population: int = _field(8, "agents")
+    interval: int = _field(20, "updates between exploit/explore rounds")
+    replace_fraction: float = _field(0.25, "share of the agents replaced in each round")
+    resample_p: float = _field(0.25, "probability that explore redraws a copied value from the space")
+    proposal: str = _field("pbt", "explore rule", choices=("pbt", "pb2"))
 
     def __post_init__(self):
         if self.population < 1:
@@ -258,6 +84,10 @@ class PBTConfig:
         d["ppo"] = self.ppo.to_dict()
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict) -> PBTConfig:
+        return cls(**dict(d, ppo=PPOConfig.from_dict(d["ppo"])))
+
 
 class Population:
     """The jitted pieces of a population run for one config and mesh."""
@@ -269,7 +99,7 @@ class Population:
                 f"the population ({cfg.population}) must divide over the {mesh.devices.size} devices; "
                 f"choose another --population or --devices"
             )
-        self.fns = fns = ppo.make_update(cfg.ppo, None)  # one agent's functions; the mesh shards agents
+        self.fns = fns = make_update(cfg.ppo, None)  # one agent's functions; the mesh shards agents
         self.agent_axis = NamedSharding(mesh, P("data"))
 
         def step(runners, hps):
@@ -282,7 +112,7 @@ class Population:
         exploit_explore = functools.partial(_exploit_explore, num_replaced=cfg.num_replaced, resample_p=cfg.resample_p)
         self.exploit_explore = jax.jit(exploit_explore, in_shardings=(None, sh, sh, None), out_shardings=(sh, sh, None, None))
 
-    def init_runners(self, key, params=None, opt_state=None, update=0) -> ppo.Runner:
+    def init_runners(self, key, params=None, opt_state=None, update=0) -> Runner:
         """Each agent's runner (own keys, envs and layout pool), stacked on a leading agent axis."""
         keys = jax.random.split(key, self.cfg.population)
         agents = [
@@ -348,6 +178,148 @@ def plot_population(out: Path, population: int):
     curves.save_png(fig, out / "population.png")
 
 
+@dataclasses.dataclass
+class Search:
+    """The population's host-side search state: hyperparameters (on the agent mesh), scores,
+    PB2's history and the PRNGs; everything a checkpoint's meta data must hold to resume."""
+
+    hps: Hyperparams
+    scores: np.ndarray
+    start_scores: np.ndarray
+    history: list
+    key: jax.Array
+    rng: np.random.Generator
+
+    def hp_host(self) -> dict:
+        return distributed.fetch(self.hps.to_dict())
+
+    def meta(self, update: int, wall_s: float) -> dict:
+        return dict(update=update, wall_s=wall_s, key=np.asarray(jax.random.key_data(self.key)).tolist(),
+                    hparams={n: v.tolist() for n, v in self.hp_host().items()},
+                    start_scores=self.start_scores.tolist(), scores=self.scores.tolist(), history=self.history)
+
+
+class PopulationRun:
+    """One population run's host loop: the population, its search state, its folder and CSVs."""
+
+    def __init__(self, cfg: PBTConfig, out, resume: bool, num_devices: int | None, log):
+        self.cfg, self.lead = cfg, distributed.is_main()
+        self.say = log if self.lead else (lambda *_: None)
+        self.tag = f"[pbt {cfg.ppo.task}]"
+        self.pop = Population(cfg, make_mesh(num_devices))
+        self.folder = RunFolder(out, self.tag, self.lead, self.say)
+        self.start_update, self.wall0 = self._start(resume)
+        self.folder.write_config(dict(pbt=self.cfg.to_dict(), devices=self.pop.mesh.devices.size,
+                                      processes=jax.process_count()))  # fmt: skip
+        n = cfg.population
+        curve_fields = ["update", "agent_env_steps", "total_env_steps", "wall_s", "steps_per_s"]
+        self.curve = self.folder.csv("curve.csv", curve_fields + [f"return_{a}" for a in range(n)])
+        self.population_csv = self.folder.csv("population.csv", POP_FIELDS)
+        if self.start_update == 0:
+            self.write_population(0, 0, np.zeros(n), np.full(n, -1))
+
+    def _start(self, resume: bool) -> tuple[int, float]:
+        cfg, n = self.cfg, self.cfg.population
+        key = jax.random.key(cfg.ppo.seed)
+        if resume:
+            params_like, opt_like = self.pop.abstract_state()
+            restored = ckpt.load(self.folder.resume_step(), params_like=params_like, opt_state_like=opt_like)
+            meta, update = restored.meta, int(restored.meta["update"])
+            key = jax.random.wrap_key_data(jnp.asarray(meta["key"], jnp.uint32))
+            hps = Hyperparams(**{name: jnp.asarray(meta["hparams"][name], _dtype(name)) for name in HYPER_FIELDS})
+            self.search = Search(distributed.put(hps, self.pop.agent_axis), np.asarray(meta["scores"]),
+                                 np.asarray(meta["start_scores"]), meta["history"], key,
+                                 np.random.default_rng([cfg.ppo.seed, update]))  # fmt: skip
+            self.runners = self.pop.init_runners(jax.random.fold_in(key, update), restored.params, restored.opt_state, update)
+            for name in ("curve.csv", "population.csv"):
+                self.folder.cut_csv(name, "update", update)
+            self.say(f"{self.tag} resumed from {restored.path} at update {update}")
+            return update, float(meta["wall_s"])
+        self.folder.start_fresh(csv_names=("curve.csv", "population.csv"))
+        key, k_hp, k_init = jax.random.split(key, 3)
+        hps = distributed.put(initial_hparams(k_hp, n, cfg.ppo), self.pop.agent_axis)
+        self.search = Search(hps, np.zeros(n), np.zeros(n), [], key, np.random.default_rng(cfg.ppo.seed))
+        self.runners = self.pop.init_runners(k_init)
+        return 0, 0.0
+
+    def write_population(self, interval: int, update: int, scores, donors):
+        s, hp_host, batch = self.search, self.search.hp_host(), self.cfg.ppo.batch_size
+        self.population_csv.write(*(
+            dict(interval=interval, update=update, agent_env_steps=update * batch, agent=a, score=float(scores[a]),
+                 start_score=float(s.start_scores[a]), donor=int(donors[a]), **_hp_rows(hp_host, a))
+            for a in range(self.cfg.population)
+        ))  # fmt: skip
+
+    def save(self, update: int, wall_s: float):
+        cfg = self.cfg
+        config = dict(network=cfg.ppo.network.to_dict(), ppo=cfg.ppo.to_dict(), pbt=cfg.to_dict(), task=cfg.ppo.task)
+        ckpt.save(self.folder.out / ckpt.CKPT_DIR, update * cfg.ppo.batch_size * cfg.population, self.runners.params,
+                  config, self.search.meta(update, wall_s), opt_state=self.runners.opt_state)  # fmt: skip
+
+    def step(self, loop: HostLoop):
+        """One update of every agent, its scores and CSV row, and the exploit/explore round when one is due."""
+        cfg, s, batch, n = self.cfg, self.search, self.cfg.ppo.batch_size, self.cfg.population
+        t0 = time.perf_counter()
+        self.runners, metrics = self.pop.step(self.runners, s.hps)
+        *recent, loss = distributed.fetch((self.runners.recent_return, self.runners.recent_count, metrics["total_loss"]))
+        dt = time.perf_counter() - t0
+        loop.advance(1, batch * n, dt)
+        update = loop.done
+        # a score needs RECENT episodes since the agent's last copy; until then it keeps its donor's
+        s.scores = np.where(recent[1] >= RECENT, _scores(recent), s.start_scores)
+        if not np.all(np.isfinite(loss)):
+            bad = np.flatnonzero(~np.isfinite(loss)).tolist()
+            raise TrainingDiverged(f"non-finite loss in update {update} for agents {bad}; stopped, the last checkpoint is kept")
+        self.curve.write(dict(update=update, agent_env_steps=update * batch, total_env_steps=update * batch * n,
+                              wall_s=round(self.wall0 + loop.elapsed_s, 2), steps_per_s=round(loop.rate or batch * n / dt),
+                              **{f"return_{a}": float(s.scores[a]) for a in range(n)}))  # fmt: skip
+        # no round in the last interval: the hyperparameters reported for the best agent are the ones it trained with
+        if update % cfg.interval == 0 and update + cfg.interval <= cfg.ppo.num_updates:
+            self.exploit_explore(update)
+
+    def exploit_explore(self, update: int):
+        cfg, s, batch = self.cfg, self.search, self.cfg.ppo.batch_size
+        hp_before = s.hp_host()
+        s.history.extend(dict(t=update * batch, hp=_hp_rows(hp_before, a), gain=float(s.scores[a] - s.start_scores[a]))
+                         for a in range(cfg.population))  # fmt: skip
+        s.key, k_round = jax.random.split(s.key)
+        self.runners, s.hps, source, replaced = self.pop.exploit_explore(
+            k_round, self.runners, s.hps, jnp.asarray(s.scores, jnp.float32)
+        )
+        source, replaced = distributed.fetch((source, replaced))
+        if cfg.proposal == "pb2" and update // cfg.interval >= 2:
+            hp_host = {name: v.copy() for name, v in s.hp_host().items()}
+            for a, pick in zip(np.flatnonzero(replaced), pb2_propose(s.history, update * batch, int(replaced.sum()), s.rng)):
+                for name, v in pick.items():
+                    hp_host[name][a] = v
+            hps = Hyperparams(**{name: jnp.asarray(hp_host[name], _dtype(name)) for name in HYPER_FIELDS})
+            s.hps = distributed.put(hps, self.pop.agent_axis)
+        s.start_scores = np.where(replaced, s.scores[source], s.scores)
+        self.write_population(update // cfg.interval, update, s.scores, np.where(replaced, source, -1))
+        self.say(f"{self.tag} exploit at update {update}: agents {np.flatnonzero(replaced).tolist()} "
+                 f"copy {source[replaced].tolist()}")  # fmt: skip
+
+    def export_best(self, update: int, wall: float) -> dict:
+        """best_hparams.json and best/ (the best agent as a plain checkpoint) -> the run's summary."""
+        cfg, s, out = self.cfg, self.search, self.folder.out
+        best = int(np.argmax(s.scores))
+        best_hp = _hp_rows(s.hp_host(), best)
+        best_params = jax.tree.map(lambda x: x[best], distributed.fetch(self.runners.params))
+        best_cfg, best_dir, batch = cfg.ppo.replace(**best_hp), out / "best", cfg.ppo.batch_size
+        if self.lead:
+            plot_population(out, cfg.population)
+            (out / "best_hparams.json").write_text(json.dumps(best_hp, indent=2))
+            if ckpt.latest_step_dir(best_dir) is not None:
+                shutil.rmtree(best_dir)
+        # every process takes part in the save (orbax); the parameters are host copies, identical everywhere
+        ckpt.save(best_dir / ckpt.CKPT_DIR, update * batch, best_params,
+                  dict(network=cfg.ppo.network.to_dict(), ppo=best_cfg.to_dict(), task=cfg.ppo.task),
+                  dict(update=update, wall_s=wall, pbt_agent=best, pbt_run=str(out),
+                       total_env_steps=update * batch * cfg.population),
+                  max_to_keep=1)  # fmt: skip
+        return dict(best_agent=best, best_score=float(s.scores[best]), hparams=best_hp, update=update, wall_s=wall)
+
+
 def train_population(
     cfg: PBTConfig,
     out: str | os.PathLike,
@@ -358,228 +330,104 @@ def train_population(
     time_limit_s: float | None = None,
     log=print,
 ) -> dict:
-    """Run (or continue) a population run in `out`; returns the best agent's summary."""
-    out = Path(out)
-    lead = distributed.is_main()  # process 0 writes the files
-    say = log if lead else (lambda *_: None)
-    pop = Population(cfg, ppo.make_mesh(num_devices))
-    n_agents, batch = cfg.population, cfg.ppo.batch_size
-    rng = np.random.default_rng(cfg.ppo.seed)
-    history: list[dict] = []  # PB2's data
-    key = jax.random.key(cfg.ppo.seed)
-    start_update, wall0 = 0, 0.0
-
-    if resume:
-        step_dir = ckpt.resume_step_dir(out)
-        params_like, opt_like = pop.abstract_state()
-        restored = ckpt.load(step_dir, params_like=params_like, opt_state_like=opt_like)
-        meta = restored.meta
-        start_update, wall0 = int(meta["update"]), float(meta["wall_s"])
-        key = jax.random.wrap_key_data(jnp.asarray(meta["key"], jnp.uint32))
-        hps = Hyperparams(**{n: jnp.asarray(meta["hparams"][n], _dtype(n)) for n in HYPER_FIELDS})
-        start_scores, scores, history = np.asarray(meta["start_scores"]), np.asarray(meta["scores"]), meta["history"]
-        rng = np.random.default_rng([cfg.ppo.seed, start_update])
-        runners = pop.init_runners(jax.random.fold_in(key, start_update), restored.params, restored.opt_state, start_update)
-        if lead:
-            for name in ("curve.csv", "population.csv"):
-                curves.truncate_rows(out / name, "update", start_update)
-        say(f"[pbt {cfg.ppo.task}] resumed from {restored.path} at update {start_update}")
-    else:
-        if ckpt.latest_step_dir(out) is not None:
-            raise ckpt.CheckpointError(f"{out} already holds checkpoints; pass --resume to continue it or choose another --out")
-        key, k_hp, k_init = jax.random.split(key, 3)
-        hps = initial_hparams(k_hp, n_agents, cfg.ppo)
-        runners = pop.init_runners(k_init)
-        start_scores = scores = np.zeros(n_agents)
-        if lead:
-            out.mkdir(parents=True, exist_ok=True)
-            for name in ("curve.csv", "population.csv"):
-                (out / name).unlink(missing_ok=True)
-    hps = distributed.put(hps, pop.agent_axis)
-    if lead:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(dict(pbt=cfg.to_dict(), devices=pop.mesh.devices.size,
-                                                         processes=jax.process_count()), indent=2))
-    curve_fields = ["update", "agent_env_steps", "total_env_steps", "wall_s", "steps_per_s"] + [f"return_{a}" for a in range(n_agents)]
-    files = {}
-    if lead:
-        for name, fields in (("curve.csv", curve_fields), ("population.csv", POP_FIELDS)):
-            new = not (out / name).exists()
-            f = open(out / name, "a", newline="")
-            files[name] = (f, csv.DictWriter(f, fields))
-            if new:
-                files[name][1].writeheader()
-
-    def write_population(interval, update, scores, donors, hp_host):
-        if not lead:
-            return
-        f, w = files["population.csv"]
-        for a in range(n_agents):
-            w.writerow(dict(interval=interval, update=update, agent_env_steps=update * batch, agent=a, score=float(scores[a]),
-                            start_score=float(start_scores[a]), donor=int(donors[a]), **_hp_rows(hp_host, a)))
-        f.flush()
-
-    def save(update, wall):
-        hp_host = distributed.fetch(hps.to_dict())
-        meta = dict(update=update, wall_s=wall, key=np.asarray(jax.random.key_data(key)).tolist(),
-                    hparams={n: v.tolist() for n, v in hp_host.items()}, start_scores=start_scores.tolist(),
-                    scores=scores.tolist(), history=history)
-        config = dict(network=cfg.ppo.network.to_dict(), ppo=cfg.ppo.to_dict(), pbt=cfg.to_dict())
-        ckpt.save(out / ckpt.CKPT_DIR, update * batch * n_agents, runners.params, config, meta, opt_state=runners.opt_state)
-
-    if start_update == 0:
-        write_population(0, 0, np.zeros(n_agents), np.full(n_agents, -1), distributed.fetch(hps.to_dict()))
-    num_updates = cfg.ppo.num_updates
-    say(f"[pbt {cfg.ppo.task}] {n_agents} agents x {num_updates} updates x {batch:,} samples, exploit every {cfg.interval} "
-        f"updates ({cfg.proposal}), {pop.mesh.devices.size} device(s) in {jax.process_count()} process(es), out {out}")
-    t_start = time.perf_counter()
-    last_log = last_ckpt = t_start
-    timed_steps, timed_s, update = 0, 0.0, start_update
+    """Run (or continue) a population run in `out`; returns the best agent's summary (with
+    `stopped` and `exit_code` as train/ppo.py's `train`)."""
+    run = PopulationRun(cfg, out, resume, num_devices, log)
+    n, batch, num_updates = cfg.population, cfg.ppo.batch_size, cfg.ppo.num_updates
+    run.say(f"{run.tag} {n} agents x {num_updates} updates x {batch:,} samples, exploit every {cfg.interval} "
+            f"updates ({cfg.proposal}), {run.pop.mesh.devices.size} device(s) in {jax.process_count()} process(es), "
+            f"out {out}")  # fmt: skip
+    loop = HostLoop(run.tag, num_updates, run.start_update, time_limit_s, ckpt_minutes, log_seconds, run.say)
     try:
-        while update < num_updates:
-            if time_limit_s is not None and time.perf_counter() - t_start >= time_limit_s:
-                say(f"[pbt {cfg.ppo.task}] time limit reached")
-                break
-            t0 = time.perf_counter()
-            runners, metrics = pop.step(runners, hps)
-            *recent, loss = distributed.fetch((runners.recent_return, runners.recent_count, metrics["total_loss"]))
-            dt = time.perf_counter() - t0
-            if update > start_update:  # the first call compiles
-                timed_steps, timed_s = timed_steps + batch * n_agents, timed_s + dt
-            update += 1
-            # a score needs RECENT episodes since the agent's last copy: the first few to finish are the short,
-            # successful ones (a copied agent looked near-perfect for a few updates); until then it keeps its donor's
-            scores = np.where(recent[1] >= ppo.RECENT, _scores(recent), start_scores)
-            if not np.all(np.isfinite(loss)):
-                bad = np.flatnonzero(~np.isfinite(loss)).tolist()
-                raise ppo.TrainingDiverged(f"non-finite loss in update {update} for agents {bad}; stopped, the last checkpoint is kept")
-            now = time.perf_counter()
-            sps = timed_steps / timed_s if timed_s else batch * n_agents / dt
-            if lead:
-                f, w = files["curve.csv"]
-                w.writerow(dict(update=update, agent_env_steps=update * batch, total_env_steps=update * batch * n_agents,
-                                wall_s=round(wall0 + now - t_start, 2), steps_per_s=round(sps),
-                                **{f"return_{a}": float(scores[a]) for a in range(n_agents)}))
-                f.flush()
-            # no round in the last interval: the hyperparameters reported for the best agent are the ones it trained with
-            if update % cfg.interval == 0 and update + cfg.interval <= num_updates:
-                hp_before = distributed.fetch(hps.to_dict())
-                history.extend(dict(t=update * batch, hp=_hp_rows(hp_before, a), gain=float(scores[a] - start_scores[a]))
-                               for a in range(n_agents))
-                key, k_round = jax.random.split(key)
-                runners, hps, source, replaced = pop.exploit_explore(k_round, runners, hps, jnp.asarray(scores, jnp.float32))
-                source, replaced = distributed.fetch((source, replaced))
-                if cfg.proposal == "pb2" and update // cfg.interval >= 2:
-                    hp_host = {n: v.copy() for n, v in distributed.fetch(hps.to_dict()).items()}
-                    for a, pick in zip(np.flatnonzero(replaced), pb2_propose(history, update * batch, int(replaced.sum()), rng)):
-                        for n, v in pick.items():
-                            hp_host[n][a] = v
-                    hps = distributed.put(Hyperparams(**{n: jnp.asarray(hp_host[n], _dtype(n)) for n in HYPER_FIELDS}), pop.agent_axis)
-                start_scores = np.where(replaced, scores[source], scores)
-                write_population(update // cfg.interval, update, scores, np.where(replaced, source, -1), distributed.fetch(hps.to_dict()))
-                say(f"[pbt {cfg.ppo.task}] exploit at update {update}: agents {np.flatnonzero(replaced).tolist()} "
-                    f"copy {source[replaced].tolist()}")
-            if now - last_log >= log_seconds or update == num_updates:
-                best = int(np.argmax(scores))
-                say(f"[pbt {cfg.ppo.task}] update {update}/{num_updates} env steps {update * batch * n_agents:,} "
-                    f"{sps:,.0f} steps/s | return100 best {scores[best]:.3f} (agent {best}) mean {scores.mean():.3f}")
-                last_log = now
-            if now - last_ckpt >= 60 * ckpt_minutes and update < num_updates:
-                save(update, wall0 + now - t_start)
-                if lead:
-                    plot_population(out, n_agents)
-                last_ckpt = time.perf_counter()
+        with loop:
+            while loop.running():
+                run.step(loop)
+                if loop.log_due():
+                    scores, best = run.search.scores, int(np.argmax(run.search.scores))
+                    run.say(f"{run.tag} update {loop.done}/{num_updates} env steps {loop.done * batch * n:,} "
+                            f"{loop.rate or 0:,.0f} steps/s {loop.eta(batch * n)} | return100 best {scores[best]:.3f} "
+                            f"(agent {best}) mean {scores.mean():.3f}")  # fmt: skip
+                if loop.checkpoint_due():
+                    run.save(loop.done, run.wall0 + loop.elapsed_s)
+                    if run.lead:
+                        plot_population(run.folder.out, n)
     finally:
-        for f, _ in files.values():
-            f.close()
-    wall = wall0 + time.perf_counter() - t_start
-    if update > start_update:
-        save(update, wall)
-    hp_host = distributed.fetch(hps.to_dict())
-    best = int(np.argmax(scores))
-    best_hp = _hp_rows(hp_host, best)
-    best_params = jax.tree.map(lambda x: x[best], distributed.fetch(runners.params))
-    best_cfg = cfg.ppo.replace(**best_hp)
-    best_dir = out / "best"
-    if lead:
-        plot_population(out, n_agents)
-        (out / "best_hparams.json").write_text(json.dumps(best_hp, indent=2))
-        if ckpt.latest_step_dir(best_dir) is not None:
-            shutil.rmtree(best_dir)
-    # every process takes part in the save (orbax); the parameters are host copies, identical everywhere
-    ckpt.save(best_dir / ckpt.CKPT_DIR, update * batch, best_params,
-              dict(network=cfg.ppo.network.to_dict(), ppo=best_cfg.to_dict()),
-              dict(update=update, wall_s=wall, pbt_agent=best, pbt_run=str(out), total_env_steps=update * batch * n_agents),
-              max_to_keep=1)  # fmt: skip
-    status = "done" if update >= num_updates else "stopped (--resume continues)"
-    say(f"[pbt {cfg.ppo.task}] {status} at update {update}: {update * batch * n_agents:,} env steps in {wall:.0f} s; "
-        f"best agent {best} return100 {scores[best]:.3f}; {best_dir}, {out / 'best_hparams.json'}")
-    return dict(best_agent=best, best_score=float(scores[best]), hparams=best_hp, update=update, wall_s=wall,
-                steps_per_s=timed_steps / timed_s if timed_s else float("nan"))
+        run.folder.close()
+    wall = run.wall0 + loop.elapsed_s
+    if loop.done > run.start_update:
+        run.save(loop.done, wall)
+    summary = run.export_best(loop.done, wall)
+    status = "done" if loop.done >= num_updates else "stopped (--resume continues)"
+    run.say(f"{run.tag} {status} at update {loop.done}: {loop.done * batch * n:,} env steps in {wall:.0f} s; "
+            f"best agent {summary['best_agent']} return100 {summary['best_score']:.3f}; {run.folder.out / 'best'}, "
+            f"{run.folder.out / 'best_hparams.json'}")  # fmt: skip
+    return dict(summary, steps_per_s=loop.rate or float("nan"), stopped=loop.stop_reason, exit_code=loop.exit_code)
 
 
 # --- CLI ----------------------------------------------------------------------------------
 
+AGENT_DEFAULTS = dict(num_envs=256, pool_size=1024, pool_refresh=256)  # per agent: smaller than a single run's
 
-def parse_args(argv=None) -> argparse.Namespace:
-    d, dp = PPOConfig(), PBTConfig(PPOConfig())
+
+def parse_args(argv=None) -> tuple[argparse.Namespace, list[cli.Flag], list[cli.Flag]]:
     p = argparse.ArgumentParser(prog="train/pbt.py", description="Population-based training of jaxgrid PPO agents.")
-    p.add_argument("--task", required=True, choices=jaxgrid.TASKS)
-    p.add_argument("--population", type=int, default=dp.population)
-    p.add_argument("--steps", type=int, default=None, help="env steps summed over the population (default population x 2M)")
-    p.add_argument("--interval", type=int, default=dp.interval, help="updates between exploit/explore rounds")
-    p.add_argument("--proposal", choices=("pbt", "pb2"), default=dp.proposal)
-    p.add_argument("--replace-fraction", type=float, default=dp.replace_fraction)
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--out", default=None, help="run directory (default runs/pbt-<task>-s<seed>)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    p.add_argument("--num-envs", type=int, default=256, help="envs per agent")
-    p.add_argument("--num-steps", type=int, default=d.num_steps, help="rollout length (the same for every agent)")
-    p.add_argument("--epochs", type=int, default=d.num_epochs, help="epochs (the same for every agent)")
-    p.add_argument("--minibatches", type=int, default=4, help="minibatches per epoch (the same for every agent)")
-    p.add_argument("--pool-size", type=int, default=1024, help="layouts per agent")
-    p.add_argument("--rooms", default=None, help="room counts to draw from, e.g. 1 or 2,3,4 (default: the task's)")
-    p.add_argument("--devices", type=int, default=None, help="shard the agents over the first N devices (default all)")
-    p.add_argument("--ckpt-minutes", type=float, default=5.0)
-    p.add_argument("--log-seconds", type=float, default=10.0)
-    p.add_argument("--time-limit", type=float, default=None, metavar="MINUTES")
+    pbt_flags = cli.add_config_flags(p, PBTConfig, exclude=("ppo",), title="population (PBTConfig)")
+    agent_flags = cli.add_config_flags(p, PPOConfig, defaults=AGENT_DEFAULTS, exclude=("total_steps",),
+                                       required=("task",), title="every agent (PPOConfig)")  # fmt: skip
+    g = p.add_argument_group("run")
+    g.add_argument("--steps", type=int, default=None, help="env steps summed over the population (default: population x 2M)")
+    g.add_argument("--out", default=None, help="run directory (default: runs/pbt-<task>-s<seed>)")
+    g.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    g.add_argument("--devices", type=int, default=None, help="shard the agents over the first N devices (default: all)")
+    g.add_argument("--ckpt-minutes", type=float, default=5.0, help="minutes between checkpoints (default: 5)")
+    g.add_argument("--log-seconds", type=float, default=10.0, help="seconds between progress lines (default: 10)")
+    g.add_argument("--time-limit", type=float, default=None, metavar="MINUTES", help="checkpoint and stop after this long")
     distributed.add_cli_args(p)
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    return args, pbt_flags, agent_flags
 
 
-def config_from_args(args) -> PBTConfig:
-    if args.population < 2:  # one agent is a plain run (the throughput benchmark times it as a baseline)
-        raise ValueError(f"--population: PBT needs at least 2 agents, got {args.population}")
-    rooms = None if args.rooms is None else tuple(int(r) for r in args.rooms.split(","))
-    total = args.steps or args.population * 2_000_000
-    agent = PPOConfig(
-        task=args.task, total_steps=max(1, total // args.population), num_envs=args.num_envs, num_steps=args.num_steps,
-        num_epochs=args.epochs, num_minibatches=args.minibatches, seed=args.seed, room_counts=rooms,
-        pool_size=args.pool_size, pool_refresh=min(PPOConfig.pool_refresh, args.pool_size),
-    )  # fmt: skip
-    return PBTConfig(agent, population=args.population, interval=args.interval, replace_fraction=args.replace_fraction,
-                     proposal=args.proposal)
+def config_from_args(args, pbt_flags, agent_flags) -> PBTConfig:
+    population = args.cfg__population or PBTConfig.population
+    if population < 2:  # one agent is a plain run (the throughput benchmark times it as a baseline)
+        raise ValueError(f"--population: PBT needs at least 2 agents, got {population}")
+    total = args.steps if args.steps is not None else population * 2_000_000
+    if total <= 0:
+        raise ValueError(f"--steps must be positive, got {total}")
+    base = PPOConfig(**AGENT_DEFAULTS)
+    if args.cfg__pool_size is not None and args.cfg__pool_refresh is None:
+        base = base.replace(pool_size=args.cfg__pool_size, pool_refresh=min(base.pool_refresh, args.cfg__pool_size))
+    agent = cli.config_from_flags(PPOConfig, args, agent_flags, base=base, total_steps=max(1, total // population))
+    return cli.config_from_flags(PBTConfig, args, pbt_flags, base=PBTConfig(agent))
 
 
 def main(argv=None) -> int:
-    args = parse_args(argv)
-    out = Path(args.out or f"runs/pbt-{args.task}-s{args.seed}")
+    """Exit codes as train/ppo.py's: 0, 1 diverged, 2 bad input, 130 / 143 stopped by SIGINT / SIGTERM."""
+    args, pbt_flags, agent_flags = parse_args(argv)
+    seed = PPOConfig.seed if args.cfg__seed is None else args.cfg__seed
+    out = Path(args.out or f"runs/pbt-{args.cfg__task}-s{seed}")
     try:
         distributed.initialize_from_args(args)
         if args.resume:
-            step_dir = ckpt.resume_step_dir(out)
-            saved = ckpt.load(step_dir).config["pbt"]
-            cfg = PBTConfig(**dict(saved, ppo=PPOConfig.from_dict(saved["ppo"])))
-            if cfg.ppo.task != args.task:
-                raise ValueError(f"--resume: {out} is a {cfg.ppo.task!r} run, not {args.task!r}")
+            cfg = PBTConfig.from_dict(ckpt.load(ckpt.resume_step_dir(out)).config["pbt"])
+            if cfg.ppo.task != args.cfg__task:
+                raise ValueError(f"--resume: {out} is a {cfg.ppo.task!r} run, not {args.cfg__task!r}")
+            changed = cli.conflicts(args, pbt_flags, cfg) + cli.conflicts(args, agent_flags, cfg.ppo, allowed=("task",))
+            if changed or args.steps is not None:
+                raise ValueError(f"--resume continues {out} with its saved config; these flags would change it: "
+                                 f"{', '.join(changed + (['--steps'] if args.steps is not None else []))}")  # fmt: skip
         else:
-            cfg = config_from_args(args)
-        train_population(cfg, out, resume=args.resume, num_devices=args.devices, ckpt_minutes=args.ckpt_minutes,
-                         log_seconds=args.log_seconds, time_limit_s=None if args.time_limit is None else 60 * args.time_limit)
-    except (ckpt.CheckpointError, ppo.TrainingDiverged, ValueError) as e:
+            cfg = config_from_args(args, pbt_flags, agent_flags)
+        result = train_population(cfg, out, resume=args.resume, num_devices=args.devices, ckpt_minutes=args.ckpt_minutes,
+                                  log_seconds=args.log_seconds,
+                                  time_limit_s=None if args.time_limit is None else 60 * args.time_limit)  # fmt: skip
+    except (ckpt.CheckpointError, TrainingDiverged, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 1 if isinstance(e, ppo.TrainingDiverged) else 2
-    return 0
+        return EXIT_DIVERGED if isinstance(e, TrainingDiverged) else EXIT_USAGE
+    if result["exit_code"]:
+        print(f"stopped by {result['stopped']}; continue with: python train/pbt.py --task {cfg.ppo.task} --out {out} "
+              f"--resume", file=sys.stderr)  # fmt: skip
+    return result["exit_code"]
 
 
 if __name__ == "__main__":

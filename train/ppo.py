@@ -29,14 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import jaxgrid
 from train import checkpoint as ckpt
 from train import cli, curves, distributed
 from train.network import NetworkConfig
 from train.ppo_algorithm import gae, learning_rate, make_optimizer, normalize_advantages, ppo_loss, shuffled_indices
 from train.ppo_config import HYPER_FIELDS, Hyperparams, PPOConfig, read_hparams, task_mission_ids
 from train.ppo_update import RECENT, PPOFunctions, Runner, Transition, make_mesh, make_update, runner_shardings
-from train.run_folder import EXIT_BY_SIGNAL, EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
+from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
 
 __all__ = [  # the names other modules and users reach through `train.ppo`
     "CSV_FIELDS", "HYPER_FIELDS", "Hyperparams", "PPOConfig", "PPOFunctions", "RECENT", "Runner", "TrainingDiverged",

@@ -84,30 +84,6 @@ def make_mesh(num_devices: int | None = None) -> Mesh:
 # --- the jitted core -----------------------------------------------------------------
 
 
-def runner_shardings(runner: Runner, mesh: Mesh) -> Runner:
-    """Env-axis leaves split over the mesh's "data" axis; everything else replicated."""
-    data, rep = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
-    env_axis = {"env", "ep_return", "ep_length"}
-    return Runner(
-        **{
-            f.name: jax.tree.map(lambda _: data if f.name in env_axis else rep, getattr(runner, f.name))
-            for f in dataclasses.fields(Runner)
-        }
-    )
-
-
-def make_mesh(num_devices: int | None = None) -> Mesh:
-    devices = jax.devices()
-    if num_devices is not None:
-        if not 0 < num_devices <= len(devices):
-            raise ValueError(f"asked for {num_devices} devices, {len(devices)} available")
-        devices = devices[:num_devices]
-    return Mesh(np.array(devices), ("data",))
-
-
-# --- the jitted core -----------------------------------------------------------------
-
-
 def _push_recent(buf_vals, buf_count, new_vals, new_mask):
     """Append the masked `new_vals` (in order) to a RECENT-long buffer (oldest first); keep the newest."""
     k = buf_vals.shape[0]
