@@ -23,7 +23,8 @@ the episode's own mission as a one-step plan without replanning: the end-to-end 
 equivalent to `train/evaluate.py` in training semantics (a `done` ends the episode unpaid).
 
 Every episode comes back as an `EpisodeLog` (plans, subtask outcomes, reward, the action and
-mission of every step for replay) and `attribute` names the first cause of each failure.
+mission of every step for replay) and `attribute` names the first cause of each failure; both,
+with `replay`, are `train/episode_log.py`.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ import dataclasses
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
@@ -41,20 +42,19 @@ from flax import struct
 
 import jaxgrid
 from jaxgrid import wrappers as W
-from jaxgrid.constants import DONE
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND, MISSION_TO_ID, MISSIONS
 from jaxgrid.scene import scene_from_state, scene_text
+from train.episode_log import EpisodeLog, PlanRecord, SubtaskOutcome, attribute
+
+# re-exported: the loop's callers read its results with these (train.episode_log is their home)
+from train.episode_log import ATTRIBUTIONS, EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, replay  # noqa: F401
 
 # Per-env status in the jitted loop.
 RUNNING, GOAL, TIMEOUT, PLAN_OUT, NO_PLAN = range(5)
 END_NAMES = {GOAL: "goal", TIMEOUT: "timeout", NO_PLAN: "plan_exhausted"}
 PLAN_WIDTH = 16  # longest plan the executor is given (longer ones are cut; the verifier sees the whole plan)
 
-# Failure attribution categories, in the order a failed episode is checked.
-INVALID_PLAN, WRONG_PLAN, EXECUTOR, TIMEOUT_FAIL, UNATTRIBUTED = (
-    "invalid_plan", "valid_but_wrong_plan", "executor_failure", "timeout", "unattributed",
-)  # fmt: skip
-ATTRIBUTIONS = (INVALID_PLAN, WRONG_PLAN, EXECUTOR, TIMEOUT_FAIL, UNATTRIBUTED)
+
 
 
 @dataclass(frozen=True)
@@ -229,108 +229,6 @@ def _compiled(segment, policy_params, ro: Rollout, key):
     return _COMPILED[cache_key]
 
 
-# --- episode records ---------------------------------------------------------------------
-
-
-@dataclass
-class PlanRecord:
-    """One planner call: the scene it saw, what came back, and the checks.
-
-    valid: the plan passes the verifier on the scene *text* the planner read; valid_true: it
-    passes on the true scene (hidden box contents and the held object known); reason: why it
-    does not (the verifier's message), or the planner's error when there is no plan.
-    latency_s: the planner's own time for the plan (recorded when it was made, also for a
-    cached plan); wall_s: the time this call took in this run (~0 for a cache or memo hit).
-    """
-
-    round: int
-    scene_text: str
-    steps: tuple[str, ...] | None
-    path: str
-    latency_s: float
-    wall_s: float
-    cached: bool
-    valid: bool
-    valid_true: bool
-    reason: str | None = None
-    error: str | None = None
-
-
-@dataclass
-class SubtaskOutcome:
-    """What became of one subtask handed to the executor.
-
-    outcome: "done" (its `done` completed it), "failed" (`done` without completing it),
-    "goal" (the episode reached the goal during it), "timeout" (the budget ran out during it).
-    step: the step count when it ended.
-    """
-
-    plan: int
-    index: int
-    subtask: str
-    kind: str
-    outcome: str
-    step: int
-
-
-@dataclass
-class EpisodeLog:
-    episode: int
-    reward: float
-    steps: int
-    end: str
-    plans: list[PlanRecord] = field(default_factory=list)
-    subtasks: list[SubtaskOutcome] = field(default_factory=list)
-    actions: list[int] = field(default_factory=list)
-    missions: list[int] = field(default_factory=list)
-    attribution: str | None = None
-    failed_subtask: int | None = None  # 1-based position in the episode's sequence of subtasks
-    failed_kind: str | None = None
-
-    @property
-    def success(self) -> bool:
-        return self.reward > 0
-
-    def record(self) -> dict:
-        """JSON-ready summary (without the per-step arrays)."""
-        out = dataclasses.asdict(self)
-        out.pop("actions")
-        out.pop("missions")
-        for plan in out["plans"]:
-            plan["steps"] = list(plan["steps"]) if plan["steps"] is not None else None
-        out["success"] = self.success
-        return out
-
-
-def attribute(log: EpisodeLog) -> tuple[str | None, int | None, str | None]:
-    """(category, subtask number, subtask kind) of the first fault of a failed episode; Nones on success.
-
-    Walked in episode order. A plan that does not reach the goal on the true scene is the
-    planner's fault: a valid-but-wrong plan when it passes the verifier on the text the planner
-    read (the text cannot show box contents or the held object), an invalid plan otherwise (no
-    plan at all counts as one). For a plan that is valid on the true scene, the first of its
-    subtasks that ended with an unsuccessful `done` is an executor failure, and the subtask the
-    budget ran out on is a timeout. Planner-free episodes have no plans: only the executor counts.
-    """
-    if log.success:
-        return None, None, None
-    number = 0
-    plan_indices = range(len(log.plans)) if log.plans else [None]
-    for p in plan_indices:
-        if p is not None:
-            plan = log.plans[p]
-            if plan.steps is None or not plan.valid_true:
-                return (WRONG_PLAN if plan.valid else INVALID_PLAN), None, None
-        for outcome in log.subtasks:
-            if outcome.plan != (p if p is not None else 0):
-                continue
-            number += 1
-            if outcome.outcome == "failed":
-                return EXECUTOR, number, outcome.kind
-            if outcome.outcome == "timeout":
-                return TIMEOUT_FAIL, number, outcome.kind
-    return UNATTRIBUTED, None, None
-
 
 def _kind(mission: int) -> str:
     return KIND_NAMES[int(MISSION_KIND[mission])]
@@ -402,12 +300,49 @@ def plan_one(planner, verify, state, mission: str, round_: int, memo: dict | Non
 
 @dataclass
 class RunTiming:
+    """Where a `run_hierarchical` call spent its time, planning and execution apart."""
+
     plan_wall_s: float = 0.0  # host time in planner calls (this run)
     plan_latency_s: float = 0.0  # sum of the plans' own latencies (cached plans included)
     exec_s: float = 0.0  # jitted segments, compilation excluded
     compile_s: float = 0.0
     segments: int = 0
     planner_calls: int = 0
+
+
+def _next_steps(planner, verify, host, i: int, log: EpisodeLog, mission: str, rounds, max_replans: int,
+                memo: dict | None, timing: RunTiming) -> tuple[str, ...] | None:
+    """Env i's next plan (host): the planner asked about its current state until a plan comes back
+    or `rounds[i]` passes `max_replans` (then None); the episode's own `mission` as a one-step plan
+    when `planner` is None. Counts the rounds in `rounds`, logs the calls in `log` and `timing`."""
+    steps = None
+    while steps is None and rounds[i] <= max_replans:
+        rounds[i] += 1
+        if planner is None:
+            return (mission,)
+        record = plan_one(planner, verify, _one(host.env, i), mission, int(rounds[i] - 1), memo)
+        timing.planner_calls += 1
+        timing.plan_wall_s += record.wall_s
+        timing.plan_latency_s += record.latency_s
+        log.plans.append(record)
+        steps = record.steps or None
+    return steps
+
+
+def _finish_logs(host: Rollout, logs: list[EpisodeLog]) -> None:
+    """Fill in each log from the fetched final Rollout: last outcomes, reward, steps, end, the per-step
+    actions and missions, and the failure attribution."""
+    for i, log in enumerate(logs):
+        st = int(host.status[i])
+        if st in (GOAL, TIMEOUT):
+            log.subtasks += _plan_outcomes(host, i, max(len(log.plans) - 1, 0))
+        log.reward = float(host.reward[i])
+        log.steps = int(host.env.step_count[i])
+        log.end = END_NAMES[st]
+        taken = np.asarray(host.actions[i])
+        log.actions = taken[taken >= 0].tolist()
+        log.missions = np.asarray(host.missions[i])[taken >= 0].tolist()
+        log.attribution, log.failed_subtask, log.failed_kind = attribute(log)
 
 
 def run_hierarchical(
@@ -450,18 +385,8 @@ def run_hierarchical(
         for i in waiting:
             if logs[i].plans or end_to_end and rounds[i]:
                 logs[i].subtasks += _plan_outcomes(host, i, len(logs[i].plans) - 1 if logs[i].plans else 0)
-            steps = None
-            while steps is None and rounds[i] <= max_replans:
-                rounds[i] += 1
-                if end_to_end:
-                    steps = (MISSIONS[missions[i]],)
-                    break
-                record = plan_one(planner, verify, _one(host.env, i), MISSIONS[missions[i]], int(rounds[i] - 1), memo)
-                timing.planner_calls += 1
-                timing.plan_wall_s += record.wall_s
-                timing.plan_latency_s += record.latency_s
-                logs[i].plans.append(record)
-                steps = record.steps or None
+            mission = MISSIONS[missions[i]]
+            steps = _next_steps(planner, verify, host, i, logs[i], mission, rounds, max_replans, memo, timing)
             if steps is None:
                 status[i] = NO_PLAN
                 continue
@@ -484,33 +409,5 @@ def run_hierarchical(
         ro = jax.block_until_ready(compiled(executor.params, ro, k_seg))
         timing.exec_s += time.perf_counter() - start
         timing.segments += 1
-    host = jax.device_get(ro)
-    for i, log in enumerate(logs):
-        st = int(host.status[i])
-        if st in (GOAL, TIMEOUT):
-            log.subtasks += _plan_outcomes(host, i, max(len(log.plans) - 1, 0))
-        log.reward = float(host.reward[i])
-        log.steps = int(host.env.step_count[i])
-        log.end = END_NAMES[st]
-        taken = np.asarray(host.actions[i])
-        log.actions = taken[taken >= 0].tolist()
-        log.missions = np.asarray(host.missions[i])[taken >= 0].tolist()
-        log.attribution, log.failed_subtask, log.failed_kind = attribute(log)
+    _finish_logs(jax.device_get(ro), logs)
     return logs, timing
-
-
-def replay(state: jaxgrid.EnvState, log: EpisodeLog, env_params: jaxgrid.EnvParams):
-    """Yield (state, action, reward) after every step of a logged episode, from its first state
-    (one env); the first item is (state, None, None). The world is deterministic, so the logged
-    actions and missions reproduce the episode exactly."""
-    params = env_params.replace(hierarchical=True)
-    step = jax.jit(jaxgrid.step, static_argnums=3)
-    set_mission = jax.jit(jaxgrid.set_mission, static_argnums=2)
-    yield state, None, None
-    previous = DONE  # the loop hands over a subtask before the first step and after every `done`
-    for action, mission in zip(log.actions, log.missions):
-        if previous == DONE:
-            state, _ = set_mission(state, mission, params)
-        state, _, reward, _, _, _ = step(None, state, action, params)
-        previous = action
-        yield state, action, float(reward)
