@@ -40,8 +40,6 @@ from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train.hierarchy import select_rows
 from train.start_states import save
 
-# the file format's home is train/start_states.py; re-exported for callers of plan_states.load
-from train.start_states import StartStatesError, load  # noqa: F401
 
 TASK = "complex"
 

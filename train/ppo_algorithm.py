@@ -82,7 +82,7 @@ def normalize_advantages(advantages, hp):
 
     `learn` applies it to all of an epoch's minibatches at once, before their Adam steps: with
     the minibatch sharded, its mean and std are all-reduces, so this makes two per epoch
-    instead of two in every step (docs/PERFORMANCE.md, "PPO on a mesh")."""
+    instead of two in every step (docs/DESIGN.md, "PPO on a mesh")."""
     mean = advantages.mean(axis=-1, keepdims=True)
     normalized = (advantages - mean) / (advantages.std(axis=-1, ddof=1, keepdims=True) + 1e-8)
     return _select(hp.normalize_advantage, normalized, advantages)
