@@ -60,8 +60,9 @@ from benchmarks.hierarchical_output import format_attribution, format_table_10, 
 from planner.symbolic import SymbolicPlanner  # noqa: E402
 from planner.verify import verify  # noqa: E402
 from train.evaluate import EVAL_SEED, eval_keys, eval_layouts, summarize  # noqa: E402
+from train.episode_log import ATTRIBUTIONS, EXECUTOR, TIMEOUT_FAIL  # noqa: E402
 from train.executors import make_executor  # noqa: E402
-from train.hierarchy import ATTRIBUTIONS, EXECUTOR, TIMEOUT_FAIL, Executor, LoopConfig, run_hierarchical  # noqa: E402
+from train.hierarchy import Executor, LoopConfig, run_hierarchical  # noqa: E402
 
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")

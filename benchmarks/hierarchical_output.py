@@ -17,7 +17,7 @@ import numpy as np
 import jaxgrid
 from jaxgrid.constants import DONE
 from jaxgrid.render import episode_caption, render, write_gif
-from train.hierarchy import replay
+from train.episode_log import replay
 
 GIF_FRAME_MS, GIF_LAST_FRAME_MS = 150, 1500
 # SPEC Part B 8: the paper's Table 11 (the first 10 episodes), printed above ours.

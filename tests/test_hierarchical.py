@@ -23,8 +23,9 @@ from planner.scene_io import canonical_text
 from planner.symbolic import SymbolicPlanner
 from planner.verify import verify
 from train import evaluate as ev
+from train.episode_log import EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, replay
 from train.executors import oracle_policy
-from train.hierarchy import EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, Executor, LoopConfig, replay, run_hierarchical
+from train.hierarchy import Executor, LoopConfig, run_hierarchical
 
 PARAMS = jaxgrid.params_for_task("complex")
 E = 8
