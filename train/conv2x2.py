@@ -4,7 +4,7 @@
 matmul per pair of input rows. The first layer reads the uint8 frame stack as it is
 (`frame_stack_conv2x2`) and fuses its max-pool and relu (`frame_stack_conv_pool`); both have
 hand-written backwards that compute the kernel gradient only (the observation has none).
-Measurements behind these choices: docs/PERFORMANCE.md, "Network kernels (from train/network.py)".
+Measurements behind these choices: docs/PERFORMANCE.md, "Network kernels".
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def frame_stack_conv2x2(image: jax.Array, kernel: jax.Array, scale: float) -> ja
     each from only the input columns it reads: a (72, 32) band instead of one (168, 96) whose
     entries are mostly zero (2.3x fewer multiplies). The backward computes the kernel gradient
     only (the image has none), as pairs^T @ dy. On XLA:CPU this layer is bound by memory
-    traffic (docs/PERFORMANCE.md, "Network kernels (from train/network.py)")."""
+    traffic (docs/PERFORMANCE.md, "Network kernels")."""
     b, f, h, w, c = image.shape
     blocks = _column_blocks(w)
     wo = (w - 1) // blocks

@@ -6,7 +6,7 @@ for the 55 x 32 tokens of `jaxgrid.MISSION_TOKENS`, a third fewer) with exactly 
 per-mission result. `PrefixForest` pads the trees of G groups of missions to common level
 sizes, so that one batched recurrence runs them and each device of a mesh can run its own
 group. The recurrence has a hand-written backward (`forest_gru_recurrence`). Why a table of
-missions at all: docs/DESIGN.md, "The mission table (from train/network.py)".
+missions at all: docs/DESIGN.md, "The mission table".
 """
 
 from __future__ import annotations
@@ -222,7 +222,7 @@ def forest_gru_recurrence(forest: PrefixForest):
     each parent over its children, as a matmul with `child_sum`, not a scatter) and keeping
     the gate gradients; the weight gradient is then one (H, G N) @ (G N, 3H) matmul instead of
     one small accumulation per level. The python loops unroll, so the small per-level steps fuse
-    (faster than a scan on XLA:CPU: docs/PERFORMANCE.md, "Network kernels (from train/network.py)")."""
+    (faster than a scan on XLA:CPU: docs/PERFORMANCE.md, "Network kernels")."""
 
     @jax.custom_vjp
     def f(w_h, b_h, projected):

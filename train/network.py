@@ -10,7 +10,7 @@
 
 The mission GRU runs once per forward call over the distinct missions, not per sample, and
 samples gather their row of the resulting table by `mission_id` (why: docs/DESIGN.md, "The
-mission table (from train/network.py)"); a rollout computes the table once for all its steps
+mission table"); a rollout computes the table once for all its steps
 (`mission_table`), a gradient step recomputes it, so the GRU is trained through the gather.
 The GRU over the missions' prefix forest is `train/mission_gru.py`; the banded convolutions
 and the fused first layer are `train/conv2x2.py`.

@@ -9,7 +9,7 @@ hyperparameters, train together: train/ppo_update.py's update vmapped over the a
 the agents sharded over a 1-D mesh of all devices. `--steps` counts env steps summed over the
 population. Every `--interval` updates the bottom quarter copies the top quarter (exploit) and
 perturbs (`--proposal pbt`) or GP-UCB-proposes (`pb2`) its hyperparameters (explore):
-train/pbt_search.py, and docs/DESIGN.md, "Population-based training (from train/pbt.py)", for the reasons.
+train/pbt_search.py, and docs/DESIGN.md, "Population-based training", for the reasons.
 
 Output in --out: curve.csv (per update: every agent's mean return), population.csv (per
 interval and agent: score, donor, hyperparameters for the next interval), population.png,
