@@ -62,7 +62,8 @@ from planner.verify import verify  # noqa: E402
 from train.evaluate import EVAL_SEED, eval_keys, eval_layouts, summarize  # noqa: E402
 from train.episode_log import ATTRIBUTIONS, EXECUTOR, TIMEOUT_FAIL  # noqa: E402
 from train.executors import make_executor  # noqa: E402
-from train.hierarchy import Executor, LoopConfig, run_hierarchical  # noqa: E402
+from train.executors import Executor  # noqa: E402
+from train.hierarchy import LoopConfig, run_hierarchical  # noqa: E402
 
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")

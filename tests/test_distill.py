@@ -24,7 +24,7 @@ import pytest
 from jaxgrid.missions import KIND_NAMES
 from train import checkpoint as ckpt
 from train import distill as D
-from train import evaluate as ev
+from train.executors import load_model
 from train.network import ActorCritic, NetworkConfig, init_params
 
 TINY_NET = NetworkConfig(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
@@ -261,7 +261,7 @@ def test_distillation_raises_agreement_well_above_chance(tmp_path, teachers, dat
     assert loss1 < 0.5 * loss0, (loss0, loss1)
     assert agree1 > max(agree0, majority) + 0.15 and agree1 > 0.6, (agree0, agree1, majority)
     # the kept checkpoint is the best by loss (no held-out split: the training loss) and loads for evaluation
-    _, params, restored = ev.load_model(tmp_path / "run")
+    _, params, restored = load_model(tmp_path / "run")
     assert restored.meta["epoch"] == result["best_epoch"]
     assert ckpt.trained_task(restored.config) == "all" and NetworkConfig.from_dict(restored.config["network"]) == TINY_NET
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(result["params"])):
@@ -302,7 +302,7 @@ def test_cli_end_to_end_with_dagger(tmp_path, teacher_dirs):
     assert [r["round"] for r in summary["rounds"]] == [0, 1]
     assert summary["rounds"][1]["samples"] > summary["teacher_dataset"]["samples"]
     assert set(summary["rounds"][1]["learner_rollouts"]) >= set(KIND_NAMES)
-    _, _, best = ev.load_model(out)  # what `train/evaluate.py OUT` reads: the best of the last round
+    _, _, best = load_model(out)  # what `train/evaluate.py OUT` reads: the best of the last round
     assert best.meta["round"] == 1 and ckpt.trained_task(best.config) == "all"
     last = ckpt.load(out / "last")
     assert last.meta["round"] == 1 and last.meta["epoch"] == 2

@@ -25,7 +25,8 @@ from planner.verify import verify
 from train import evaluate as ev
 from train.episode_log import EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, replay
 from train.executors import oracle_policy
-from train.hierarchy import Executor, LoopConfig, run_hierarchical
+from train.executors import Executor
+from train.hierarchy import LoopConfig, run_hierarchical
 
 PARAMS = jaxgrid.params_for_task("complex")
 E = 8

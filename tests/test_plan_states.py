@@ -15,6 +15,7 @@ from jaxgrid import wrappers as W
 from jaxgrid.constants import DONE, KEY
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import evaluate as ev
+from train.executors import oracle_policy
 from train import plan_states as ps
 from train import ppo
 from train import start_states as ss
@@ -48,7 +49,7 @@ def test_the_oracle_completes_every_start_as_its_own_subtask_episode(starts):
     """The snapshots are consistent worlds: each subtask is achievable from its start."""
     states, _, path = starts
     loaded, obs, _ = ss.load(path)
-    result = ev.run_episodes(ev.oracle_policy, None, jaxgrid.params_for_task("complex"), (loaded, obs), jax.random.key(0))
+    result = ev.run_episodes(oracle_policy, None, jaxgrid.params_for_task("complex"), (loaded, obs), jax.random.key(0))
     assert np.all(result["reward"] > 0), np.flatnonzero(result["reward"] <= 0)
 
 

@@ -10,7 +10,8 @@ import pytest
 import jaxgrid
 from jaxgrid.build import build_state
 from jaxgrid.scene import Door
-from train.evaluate import eval_keys, eval_layouts, oracle_policy, run_episodes, summarize
+from train.evaluate import eval_keys, eval_layouts, run_episodes, summarize
+from train.executors import oracle_policy
 
 PARAMS = jaxgrid.EnvParams()  # stepping semantics only: the hand-built states bring their own layouts
 

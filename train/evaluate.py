@@ -34,8 +34,7 @@ from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import checkpoint as ckpt
 from train.cli import parse_rooms
 from train.executors import POLICIES, load_executor, oracle_policy, random_policy
-from train.executors import load_model, model_policy  # noqa: F401  (older callers import them from here)
-from train.hierarchy import Executor
+from train.executors import Executor
 
 EVAL_SEED = 20_260_921
 

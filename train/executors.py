@@ -1,7 +1,7 @@
 """Executors: a checkpoint or a name turned into the batched policy the eval and plan loops run.
 
 A policy is a hashable function (policy_params, env states (E,), stacked obs (E,), key) ->
-actions (E,) int32; an `Executor` (train/hierarchy.py) pairs one with its parameters.
+actions (E,) int32; an `Executor` pairs one with its parameters.
 train/evaluate.py plays them on fixed eval episodes, train/hierarchy.py under a planner,
 and benchmarks/ build theirs here (`make_executor`).
 """
@@ -9,17 +9,28 @@ and benchmarks/ build theirs here (`make_executor`).
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
 
 import jaxgrid
 from train import checkpoint as ckpt
-from train.hierarchy import Executor
 from train.network import ActorCritic, NetworkConfig, init_params
 from train.oracle import oracle_action
 
 POLICIES = ("model", "oracle", "random")
+
+
+@dataclass(frozen=True)
+class Executor:
+    """A batched policy (policy_params, env states (E,), stacked obs (E,), key) -> actions (E,) int32,
+    as below; `policy` must be hashable (it keys the compiled loop)."""
+
+    name: str
+    policy: Callable
+    params: object = None
 
 
 # --- policies: (policy_params, env states (E,), stacked obs (E,), key) -> actions (E,) ----

@@ -32,7 +32,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
@@ -45,6 +44,7 @@ from jaxgrid import wrappers as W
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND, MISSION_TO_ID, MISSIONS
 from jaxgrid.scene import scene_from_state, scene_text
 from train.episode_log import EpisodeLog, PlanRecord, SubtaskOutcome, attribute
+from train.executors import Executor
 
 # re-exported: the loop's callers read its results with these (train.episode_log is their home)
 from train.episode_log import ATTRIBUTIONS, EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, replay  # noqa: F401
@@ -71,16 +71,6 @@ class LoopConfig:
             raise ValueError(f"max_replans must be >= 0, got {self.max_replans}")
         if self.plan_width < 1:
             raise ValueError(f"plan_width must be >= 1, got {self.plan_width}")
-
-
-@dataclass(frozen=True)
-class Executor:
-    """A batched policy (policy_params, env states (E,), stacked obs (E,), key) -> actions (E,) int32,
-    as in `train/evaluate.py`; `policy` must be hashable (it keys the compiled loop)."""
-
-    name: str
-    policy: Callable
-    params: object = None
 
 
 # --- the device loop ---------------------------------------------------------------------

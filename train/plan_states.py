@@ -86,18 +86,19 @@ def collect(episodes: int, seed: int = 0, chunk: int = 2000, log=print) -> tuple
     subtask hand-over as a fresh subtask start (EnvState with leading axis = starts) and a summary."""
     from planner.symbolic import SymbolicPlanner
     from planner.verify import verify
-    from train import evaluate as ev
-    from train.hierarchy import Executor, run_hierarchical
+    from train.evaluate import eval_layouts
+    from train.executors import Executor, oracle_policy
+    from train.hierarchy import run_hierarchical
 
     if episodes <= 0 or chunk <= 0:
         raise ValueError(f"episodes and chunk must be positive, got {episodes} and {chunk}")
     env_params = jaxgrid.params_for_task(TASK)
     replay_params = env_params.replace(hierarchical=True)
     keys = collection_keys(episodes, seed)
-    oracle, planner = Executor("oracle", ev.oracle_policy), SymbolicPlanner()
+    oracle, planner = Executor("oracle", oracle_policy), SymbolicPlanner()
     parts, rewards, start = [], [], time.perf_counter()
     for lo in range(0, episodes, chunk):
-        states, obs = ev.eval_layouts(env_params, keys[lo : lo + chunk])
+        states, obs = eval_layouts(env_params, keys[lo : lo + chunk])
         logs, _ = run_hierarchical(oracle, planner, verify, env_params, (states, obs), jax.random.key(seed + lo))
         width = max(len(episode.actions) for episode in logs)
         actions = np.full((len(logs), width), -1, np.int32)
