@@ -77,11 +77,15 @@ def carried_code(env: MiniGridEnv) -> tuple[int, int]:
     return (OBJECT_TO_IDX[env.carrying.type], COLOR_TO_IDX[env.carrying.color])
 
 
-def box_contents_grid(env: MiniGridEnv) -> np.ndarray:
-    out = np.zeros((env.width, env.height), np.uint8)
-    for x in range(env.width):
-        for y in range(env.height):
-            cell = env.grid.get(x, y)
+def grid_codes(env: MiniGridEnv) -> tuple[np.ndarray, np.ndarray]:
+    """The whole grid as `Grid.encode()` gives it (each cell's own `encode()`, empty cells (1, 0, 0)) and what
+    each box holds as object codes, both (width, height)-indexed; one pass over the row-major cell list."""
+    codes = np.zeros((env.height * env.width, 3), np.uint8)
+    codes[:, 0] = OBJECT_TO_IDX["empty"]
+    boxes = np.zeros(env.height * env.width, np.uint8)
+    for k, cell in enumerate(env.grid.grid):
+        if cell is not None:
+            codes[k] = cell.encode()
             if isinstance(cell, Box) and cell.contains is not None:
-                out[x, y] = OBJECT_TO_IDX[cell.contains.type]
-    return out
+                boxes[k] = OBJECT_TO_IDX[cell.contains.type]
+    return codes.reshape(env.height, env.width, 3).transpose(1, 0, 2), boxes.reshape(env.height, env.width).T

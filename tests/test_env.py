@@ -25,6 +25,9 @@ def pool():
     return W.make_pool(jax.random.key(0), TRAIN, 8)
 
 
+_step = jax.jit(jaxgrid.step)  # compiled once per params (a pytree without leaves), not dispatched op by op
+
+
 def R(n, max_steps=121):
     return float(np.float32(1 - 0.9 * (n / max_steps)))
 
@@ -47,7 +50,7 @@ def room(mission, carrying=None, **kw):
 def run(state, actions, params=TRAIN):
     out = []
     for a in actions:
-        state, obs, reward, terminated, truncated, info = jaxgrid.step(None, state, a, params)
+        state, obs, reward, terminated, truncated, info = _step(None, state, a, params)
         out.append((float(reward), bool(terminated), bool(truncated), {k: bool(v) for k, v in info.items()}))
     return state, out
 
@@ -60,7 +63,7 @@ def test_observation_shapes_and_dtypes(pool):
     chex.assert_shape(obs.mission, (32,))
     chex.assert_type([obs.direction, obs.mission, obs.mission_id], jnp.int32)
     assert jaxgrid.detokenize(obs.mission) == jaxgrid.MISSIONS[int(obs.mission_id)]
-    state, obs, reward, terminated, truncated, info = jaxgrid.step(None, state, FORWARD, TRAIN)
+    state, obs, reward, terminated, truncated, info = _step(None, state, FORWARD, TRAIN)
     chex.assert_type(reward, jnp.float32)
     chex.assert_shape([reward, terminated, truncated], ())
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from collections import deque
 
-import jax
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from jaxgrid_layouts import CHUNK, generated, take
 
 import jaxgrid
 from jaxgrid.constants import (
@@ -29,14 +30,16 @@ CONFIGS = {
     "complex": jaxgrid.params_for_task("complex"),
     "complex-decoys": jaxgrid.params_for_task("complex", decoy_doors=True, room_counts=(3, 4), p_key_in_box=1.0),
 }
-BATCH = 48
-_generate = jax.jit(jax.vmap(jaxgrid.generate, in_axes=(0, None)), static_argnums=1)
+BATCH = CHUNK
+
+
+def _generated(config: str, seed: int, n: int = BATCH):
+    return generated(CONFIGS[config], seed, n)
 
 
 def _layouts(config: str, seed: int):
-    states = _generate(jax.random.split(jax.random.key(seed), BATCH), CONFIGS[config])
-    states = jax.tree.map(np.asarray, states)
-    return [jax.tree.map(lambda x: x[i], states) for i in range(BATCH)]
+    states = _generated(config, seed)
+    return [take(states, i) for i in range(BATCH)]
 
 
 def _neighbours(x, y):
@@ -83,6 +86,7 @@ def _solvable(state) -> bool:
         unlocked_colours |= new
 
 
+@pytest.mark.slow  # 25 x 48 layouts checked in Python
 @settings(max_examples=25, deadline=None)
 @given(config=st.sampled_from(sorted(CONFIGS)), seed=st.integers(0, 2**31 - 1))
 def test_generated_layouts_satisfy_the_placement_rules(config, seed):
@@ -136,11 +140,10 @@ def test_generated_layouts_satisfy_the_placement_rules(config, seed):
 def test_keys_for_locked_doors_are_where_the_original_puts_them():
     """2 rooms: in the agent's room; 3 rooms: the two doors of the agent's room have keys there and the far
     door none; 4 rooms: far-door keys in the neighbouring room that borders that door."""
-    states = _generate(jax.random.split(jax.random.key(11), 400), CONFIGS["complex"])
-    states = jax.tree.map(np.asarray, states)
+    states = _generated("complex", 11, 400)
     checked = 0
     for i in range(400):
-        s = jax.tree.map(lambda x: x[i], states)
+        s = take(states, i)
         n, grid = int(s.n_rooms), s.grid
         room_map, pairs = ROOM_MAPS[n], DOOR_ROOMS[n]
         agent_room = room_map[tuple(s.agent_pos)]
@@ -165,7 +168,7 @@ def test_keys_for_locked_doors_are_where_the_original_puts_them():
 def test_distributions_match_the_original():
     """Room counts, door locks, boxed keys and subtask kinds are drawn as the original draws them."""
     n = 2000
-    complex_states = jax.tree.map(np.asarray, _generate(jax.random.split(jax.random.key(1), n), CONFIGS["complex"]))
+    complex_states = _generated("complex", 1, n)
     rooms = np.bincount(complex_states.n_rooms, minlength=5)[2:] / n
     assert np.all(np.abs(rooms - 1 / 3) < 0.05)
     door_cells = complex_states.grid[np.arange(n)[:, None], complex_states.door_pos[:, :, 0], complex_states.door_pos[:, :, 1]]
@@ -181,6 +184,6 @@ def test_distributions_match_the_original():
             hidden += int(((g[..., 0] == BOX) & (g[..., 1] == colour) & (boxes == KEY)).sum())
     boxed = hidden / (hidden + loose)
     assert abs(boxed - 0.5) < 0.06
-    all_states = jax.tree.map(np.asarray, _generate(jax.random.split(jax.random.key(2), n), jaxgrid.EnvParams()))
+    all_states = _generated("subtasks", 2, n)  # the training params over every room count
     kinds = np.bincount(MISSION_KIND[all_states.mission_id], minlength=4) / n
     assert np.all(np.abs(kinds - 0.25) < 0.04)

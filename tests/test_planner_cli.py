@@ -63,6 +63,7 @@ def test_malformed_scene_in_a_subprocess_has_no_traceback(tmp_path):
     assert proc.stderr.strip().splitlines() == ["planner: error: scene line 3: '- robot': an object line before any room section"]
 
 
+@pytest.mark.slow  # a fresh process loads the embedded model
 def test_embedded_model_end_to_end(tmp_path):
     embedded_model_or_skip()
     proc = subprocess.run(

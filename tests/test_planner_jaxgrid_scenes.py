@@ -4,7 +4,6 @@ The planner reads only the text, so it must agree with the hidden truth: the pla
 under the generator's box rule must be valid against the real box contents.
 """
 
-import numpy as np
 import pytest
 
 jax = pytest.importorskip("jax")
@@ -17,10 +16,10 @@ from planner.verify import verify  # noqa: E402
 
 
 def generated_scenes(params, n, seed):
-    keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    states = jax.jit(jax.vmap(lambda key: jaxgrid.generate(key, params)))(keys)
-    states = jax.tree.map(np.asarray, states)
-    return [scene_from_state(jax.tree.map(lambda x: x[i], states)) for i in range(n)]
+    from jaxgrid_layouts import generated, take  # the generator tests' compile for the same params
+
+    states = generated(params, seed, n)
+    return [scene_from_state(take(states, i)) for i in range(n)]
 
 
 @pytest.mark.parametrize(

@@ -29,6 +29,7 @@ def planner():
     return planner
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_grammar_plans_always_parse_and_name_only_scene_objects(planner):
     for scene_id in ("multi_2", "pkp_1", "multi_4"):
         text = PAPER[scene_id].text
@@ -41,6 +42,7 @@ def test_grammar_plans_always_parse_and_name_only_scene_objects(planner):
         assert result.tokens_generated > 0 and result.latency_s > 0
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_same_plan_twice_even_after_other_scenes(planner):
     text = PAPER["multi_4"].text
     first = planner.plan(text)
@@ -49,6 +51,7 @@ def test_same_plan_twice_even_after_other_scenes(planner):
     assert first.raw_text == second.raw_text and first.steps == second.steps
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_valid_grammar_in_verified_mode_solves_paper_scenes(planner):
     verified = planner.with_decode(DecodeConfig(mode="verified", grammar_steps="valid"))
     for scene_id in ("multi_2", "multi_4"):
@@ -57,6 +60,7 @@ def test_valid_grammar_in_verified_mode_solves_paper_scenes(planner):
         assert result.path in ("llm_first_try", "repaired", "fallback")
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_verified_mode_falls_back_or_fails_as_configured(planner):
     """A 4-line grammar cannot hold multi_6's 6-step plan, so every attempt is invalid."""
     text = PAPER["multi_6"].text
@@ -70,6 +74,7 @@ def test_verified_mode_falls_back_or_fails_as_configured(planner):
     assert failed.attempts == 1 and failed.raw_text
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_free_mode_returns_a_result_not_an_exception(planner):
     free = planner.with_decode(DecodeConfig(mode="free"))
     result = free.plan(PAPER["gtg_0"].text)
@@ -77,6 +82,7 @@ def test_free_mode_returns_a_result_not_an_exception(planner):
     assert result.ok or (result.failures == ("parse_error",) and result.error)
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_plan_cache_hits_and_keys(planner, tmp_path):
     cached = planner.with_decode(planner.config.decode)
     cached.cache = PlanCache(tmp_path)
@@ -90,12 +96,14 @@ def test_plan_cache_hits_and_keys(planner, tmp_path):
     assert cached.cache_key(PAPER["multi_4"].text) != cached.cache_key(text)
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_grammar_is_checked_by_llama_before_sampling(planner):
     with pytest.raises(GrammarError):
         planner.check_grammar('root ::= undefined-rule\n')
     planner.check_grammar('root ::= "1. " "go to goal"\n')
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_malformed_scene_is_a_clear_error(planner):
     with pytest.raises(SceneParseError, match="line 2"):
         planner.plan("The scene contains:\nSix rooms.\nMission: go to goal")
@@ -131,6 +139,7 @@ def choices(planner):
     return other
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_choices_decoder_writes_plans_of_the_language(choices):
     from planner.grammar import plan_language
 
@@ -143,6 +152,7 @@ def test_choices_decoder_writes_plans_of_the_language(choices):
         assert choices.plan(text).raw_text == result.raw_text  # greedy: the same answer again
 
 
+@pytest.mark.slow  # loads and runs the embedded model
 def test_choices_decoder_runs_no_model_for_a_forced_plan(choices):
     """With the 'valid' language a scene whose mission is reachable at once has one plan: no decision, no model time."""
     from dataclasses import replace

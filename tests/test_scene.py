@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 import pytest
+from jaxgrid_layouts import generated, take
 
 import jaxgrid
 from jaxgrid.build import build_state
@@ -138,10 +138,9 @@ def test_structured_scene_fields():
 @pytest.mark.parametrize("task", ["all", "complex"])
 def test_generated_scene_text_lists_every_visible_object_once(task):
     params = jaxgrid.params_for_task(task, room_counts=(1, 2, 3, 4) if task == "all" else (2, 3, 4))
-    states = jax.jit(jax.vmap(jaxgrid.generate, in_axes=(0, None)), static_argnums=1)(
-        jax.random.split(jax.random.key(5), 64), params)
+    states = generated(params, 5, 64)  # the generator test's compile for these params
     for i in range(64):
-        state = jax.tree.map(lambda x: x[i], states)
+        state = take(states, i)
         text = jaxgrid.describe(state)
         scene = jaxgrid.scene_from_state(state)
         items = [item for room in scene.rooms for item in scene.objects[room]]
