@@ -139,6 +139,7 @@ def test_stepping_matches_minigrid(name):
     assert compared_steps > 60 * n_layouts
 
 
+@pytest.mark.slow  # reads the stepping tests' trajectory (computes it when run alone)
 def test_parity_streams_exercise_interactions():
     """The biased streams pick up, drop, open boxes and unlock doors often enough to matter."""
     states, _, _, (traj_states, _, _, _, _) = _rollout("complex-see")
