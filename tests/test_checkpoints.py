@@ -35,6 +35,7 @@ def test_readme_reports_every_committed_checkpoint():
     assert sorted(rows) == committed
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", CHECKED)
 def test_evaluate_reproduces_the_readme_number(name):
     rows = readme_rows()

@@ -122,6 +122,7 @@ def test_sharpened_teacher_keeps_its_argmax_and_loses_entropy():
     np.testing.assert_allclose(D.sharpen(jax.nn.one_hot(jnp.arange(4), 7), 0.3), jax.nn.one_hot(jnp.arange(4), 7), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_kind_weights_and_temperature_reach_the_learners_loss(teachers, dataset):
     """The learner's held-out KL is the kind-weighted mean of the per-sample KL to the sharpened teacher."""
     data, _ = dataset
@@ -150,6 +151,7 @@ def test_kind_weights_and_temperature_reach_the_learners_loss(teachers, dataset)
 # --- dataset collection --------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_dataset_shapes_dtypes_and_stats(dataset):
     data, stats = dataset
     s = len(data)
@@ -185,10 +187,12 @@ def test_dataset_shapes_dtypes_and_stats(dataset):
     assert all(np.unique(data.obs.mission_id[ep == e]).size == 1 for e in np.unique(ep)[:16])
 
 
+@pytest.mark.slow
 def test_labels_come_from_the_teacher_of_the_episodes_subtask(teachers, dataset):
     assert_labels_from_kind_teacher(teachers, dataset[0])
 
 
+@pytest.mark.slow
 def test_teacher_acts_greedily(teachers, dataset):
     """Consecutive samples of an episode: the direction changes exactly as the teacher's argmax says for turns."""
     data, _ = dataset
@@ -201,6 +205,7 @@ def test_teacher_acts_greedily(teachers, dataset):
         assert after[i] == expected, (i, actions[i], before[i], after[i])
 
 
+@pytest.mark.slow
 def test_successful_only_keeps_the_successful_episodes(teachers):
     data, stats = D.collect(CFG, teachers, jax.random.key(0), CFG.episodes, successful_only=True)
     n_success = sum(round(stats[k]["success"] * stats[k]["episodes"]) for k in KIND_NAMES)
@@ -208,6 +213,7 @@ def test_successful_only_keeps_the_successful_episodes(teachers):
     assert stats["env_steps"] >= len(data)
 
 
+@pytest.mark.slow
 def test_kind_episode_factors_collect_that_many_episodes_of_each_kind(teachers, dataset):
     """Per-kind factors change how many episodes of each kind are played and kept, and only that:
     a kind's episodes are the first n of the layouts a plain run draws."""
@@ -247,6 +253,7 @@ def kl_and_agreement(params, data: D.Dataset) -> tuple[float, float]:
     return float(kl), float((q.argmax(-1) == p.argmax(-1)).mean())
 
 
+@pytest.mark.slow
 def test_distillation_raises_agreement_well_above_chance(tmp_path, teachers, dataset):
     data, _ = dataset
     cfg = CFG.replace(epochs=6, lr=1e-2, heldout=0.0)
@@ -269,6 +276,7 @@ def test_distillation_raises_agreement_well_above_chance(tmp_path, teachers, dat
     print(f"KL {loss0:.3f} -> {loss1:.3f}, agreement {agree0:.3f} -> {agree1:.3f} (majority {majority:.3f})")
 
 
+@pytest.mark.slow
 def test_dagger_labels_learner_states_with_the_right_teacher(teachers):
     learner = peaked_random_params(999)
     data, stats = D.collect(CFG, teachers, jax.random.key(5), CFG.episodes, learner_params=learner)
@@ -287,6 +295,7 @@ def test_dagger_labels_learner_states_with_the_right_teacher(teachers):
 # --- the CLI -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_cli_end_to_end_with_dagger(tmp_path, teacher_dirs):
     out = tmp_path / "run"
     args = ["--teachers"] + [f"{k}={v}" for k, v in teacher_dirs.items()]

@@ -123,6 +123,7 @@ def oracle():
 # --- the loop ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_done_switches_subtask_and_an_exhausted_plan_is_replanned():
     layouts = batch([two_rooms_loose_key()] * E)
     table = np.full((E, PARAMS.max_steps), DONE, np.int32)
@@ -164,6 +165,7 @@ def test_frame_stack_carries_over_between_subtasks_unless_reset(reset_stack):
     assert all(log.actions == expected for log in logs)
 
 
+@pytest.mark.slow
 def test_oracle_and_symbolic_planner_reach_the_goal_on_hand_built_scenes():
     scenes = [two_rooms_loose_key(), two_rooms_boxed_key(), three_rooms(), four_rooms_two_locked_doors(), four_rooms_boxed_key()]
     layouts = batch((scenes * 2)[:E])
@@ -224,6 +226,7 @@ def test_a_planner_that_raises_fails_its_episodes_without_crashing_the_run():
         assert log.plans[0].path == "failed" and "RuntimeError: the model server went away" in log.plans[0].error
 
 
+@pytest.mark.slow
 def test_end_to_end_mode_is_the_training_semantics_of_evaluate():
     """planner=None plays the mission alone; a `done` ends the episode unpaid, as in train/evaluate.py."""
     layouts = ev.eval_layouts(PARAMS, ev.eval_keys("complex", E))
@@ -241,6 +244,7 @@ def test_end_to_end_mode_is_the_training_semantics_of_evaluate():
 # --- the benchmark script -----------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_benchmark_end_to_end(tmp_path, capsys):
     planners = "symbolic"
     if importlib.util.find_spec("llama_cpp") is not None:

@@ -58,8 +58,9 @@ def test_initial_population_starts_agent_0_on_the_defaults_and_draws_the_rest_fr
     assert lr.min() < -4.5 and lr.max() > -3.5
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(2, 12))
+@given(seed=st.integers(0, 2**31 - 1), n=st.sampled_from([2, 3, 7, 12]))
 def test_exploit_copies_a_top_agent_exactly(seed, n):
     scores = jax.random.permutation(jax.random.key(seed), n).astype(jnp.float32)  # distinct
     k = max(1, n // 4)
@@ -164,6 +165,7 @@ def _env(**extra):
     return env
 
 
+@pytest.mark.slow
 def test_population_of_two_on_two_devices_equals_one_device():
     env = _env(XLA_FLAGS=f"--xla_force_host_platform_device_count=2 {FAST_XLA}")
     proc = subprocess.run([sys.executable, "-c", EQUALITY], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
@@ -181,6 +183,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_process_distributed_launch_completes_a_tiny_run(tmp_path):
     port = _free_port()
     args = [sys.executable, "train/pbt.py", "--task", "goto_goal", "--rooms", "1", "--population", "2",

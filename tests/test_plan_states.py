@@ -98,6 +98,7 @@ def test_fixed_rows_are_drawn_at_their_rate_and_never_refreshed(starts):
         W.with_fixed_rows(W.make_pool(jax.random.key(0), params, 8), loaded, obs, 0.0)
 
 
+@pytest.mark.slow
 def test_ppo_runner_starts_episodes_from_the_file(starts):
     """The fixed rows join the training pool, and their missions the mission table (a toggle-only
     run also meets the complex missions' go-to-goal and pickup starts)."""

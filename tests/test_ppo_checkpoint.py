@@ -179,6 +179,7 @@ ckpt.save(sys.argv[1], 4096, params, dict(network={}, ppo={}), dict(update=1))
 """
 
 
+@pytest.mark.slow
 def test_a_checkpoint_saved_on_two_devices_loads_on_one(tmp_path):
     # training runs data-parallel over 2 host devices; the committed models must load anywhere
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")

@@ -88,6 +88,7 @@ def test_oracle_complex_opens_locked_door(hand_results):
     assert 10 < int(hand_results["length"][i]) < 40
 
 
+@pytest.mark.slow
 def test_oracle_solves_generated_complex_layouts():
     # complex missions are where the door order is greedy; the four subtasks are exact (above)
     task = "complex"

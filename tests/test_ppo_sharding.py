@@ -12,6 +12,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 SCRIPT = textwrap.dedent(
@@ -58,6 +60,7 @@ SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_two_device_update_equals_one_device():
     # LLVM optimisation level 0 halves XLA:CPU compile time (both runs use it, so the comparison is fair);
     # the persistent compilation cache makes reruns start in seconds

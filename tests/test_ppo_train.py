@@ -22,7 +22,8 @@ import jaxgrid
 from train import checkpoint as ckpt
 from train import evaluate as ev
 from train.network import init_params
-from train.ppo import PPOConfig, TrainingDiverged, _check_finite, train
+from train.ppo import PPO, PPOConfig, TrainingDiverged, train
+from train.update_loop import _check_finite
 
 TINY = PPOConfig(
     task="goto_goal", room_counts=(1,), total_steps=100_000, num_envs=128, num_steps=16, num_minibatches=2,
@@ -42,6 +43,7 @@ def run(tmp_path_factory):
     return out, metrics, lines
 
 
+@pytest.mark.slow
 def test_learns_goto_goal_above_random(run):
     out, _, _ = run
     model = ev.evaluate("model", "goto_goal", 200, out, env_params=ONE_ROOM)["rows"][0]
@@ -53,6 +55,7 @@ def test_learns_goto_goal_above_random(run):
     assert model["success_pct"] > rand["success_pct"] + 5.0
 
 
+@pytest.mark.slow
 def test_run_writes_curve_plot_and_checkpoint(run):
     out, metrics, lines = run
     assert (out / "curve.png").stat().st_size > 1000
@@ -73,6 +76,7 @@ def test_run_writes_curve_plot_and_checkpoint(run):
     assert PPOConfig.from_dict(saved.config["ppo"]) == TINY
 
 
+@pytest.mark.slow
 def test_resume_continues_the_step_count(run, tmp_path):
     out, _, _ = run
     copy = tmp_path / "resumed"
@@ -93,6 +97,7 @@ def test_resume_continues_the_step_count(run, tmp_path):
     assert max(moved) > 0
 
 
+@pytest.mark.slow
 def test_resume_of_a_finished_run_changes_nothing(run, tmp_path):
     out, _, _ = run
     copy = tmp_path / "finished"
@@ -103,6 +108,7 @@ def test_resume_of_a_finished_run_changes_nothing(run, tmp_path):
     assert ckpt.latest_step_dir(copy).name == steps
 
 
+@pytest.mark.slow
 def test_evaluate_cli_on_the_checkpoint(run, tmp_path, capsys):
     out, _, _ = run
     report = tmp_path / "eval.json"
@@ -115,6 +121,7 @@ def test_evaluate_cli_on_the_checkpoint(run, tmp_path, capsys):
     assert row["reward_ci"][0] <= row["reward_x100"] <= row["reward_ci"][1]
 
 
+@pytest.mark.slow
 def test_init_from_fine_tunes_the_checkpoint(run, tmp_path):
     out, _, _ = run
     lines = []
@@ -129,6 +136,7 @@ def test_init_from_fine_tunes_the_checkpoint(run, tmp_path):
     assert dist(tuned.params, source) < 0.1 < dist(tuned.params, fresh)
 
 
+@pytest.mark.slow
 def test_sigterm_stops_after_the_update_with_a_checkpoint(run, tmp_path):
     out, _, _ = run
     copy = tmp_path / "killed"
@@ -151,7 +159,7 @@ def test_nonfinite_loss_names_the_update():
     n = 4
     metrics = {k: np.zeros(n) for k in ("total_loss", "pg_loss", "v_loss", "entropy", "approx_kl", "clip_frac",
                                         "grad_norm", "explained_var")}  # fmt: skip
-    _check_finite(metrics, 10, TINY)  # all finite: no error
+    _check_finite(PPO, metrics, 10, TINY)  # all finite: no error
     metrics["v_loss"][2] = np.nan
     with pytest.raises(TrainingDiverged, match=r"non-finite loss in update 13 \("):
-        _check_finite(metrics, 10, TINY)
+        _check_finite(PPO, metrics, 10, TINY)

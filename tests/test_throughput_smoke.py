@@ -43,6 +43,7 @@ def test_throughput_smoke(tmp_path, monkeypatch):
 TINY_NET = dict(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
 
 
+@pytest.mark.slow
 def test_ppo_training_rows():
     pytest.importorskip("optax")  # the `train` extra
     from train.network import NetworkConfig
@@ -73,6 +74,7 @@ def test_ppo_training_rows():
     assert "ours" in throughput.format_training_table(rows)
 
 
+@pytest.mark.slow
 def test_population_training_rows():
     pytest.importorskip("optax")  # the `train` extra
     from train.network import NetworkConfig

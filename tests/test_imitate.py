@@ -1,0 +1,70 @@
+"""train/imitate.py: the oracle labels every step, the mixture follows its schedule, the loss
+is cross-entropy to the labels, and a short run makes the learner agree with the oracle far
+more than at initialisation; the run folder is PPO's (checkpoint loads for fine-tuning)."""
+
+from __future__ import annotations
+
+import csv
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from train import checkpoint as ckpt
+from train import imitate
+from train.executors import load_model
+from train.oracle import oracle_action
+
+TINY = imitate.ImitateConfig(task="goto_goal", room_counts=(1,), total_steps=24 * 128 * 8, num_envs=128, num_steps=8,
+                             num_epochs=16, num_minibatches=2, pool_size=128, pool_refresh=64, oracle_prob=0.5,
+                             oracle_decay=0.5, lr_init=3e-3, lr_final=1e-3)  # fmt: skip
+
+
+def test_config_checks_and_schedule():
+    with pytest.raises(ValueError, match="oracle_prob"):
+        TINY.replace(oracle_prob=1.0)
+    with pytest.raises(ValueError, match="oracle_decay"):
+        TINY.replace(oracle_decay=0.0)
+    assert TINY.num_updates == 24
+    assert float(TINY.oracle_prob_at(0)) == 0.5
+    assert float(TINY.oracle_prob_at(6)) == pytest.approx(0.25)
+    assert float(TINY.oracle_prob_at(12)) == 0.0 and float(TINY.oracle_prob_at(20)) == 0.0
+    assert imitate.ImitateConfig.from_dict(TINY.to_dict()) == TINY
+
+
+@pytest.mark.slow
+def test_every_step_is_labelled_with_the_oracles_action():
+    fns = imitate.make_imitation(TINY)
+    runner = fns.init_runner(jax.random.key(0))
+    _, traj, returns, stats = jax.jit(fns.rollout)(runner)
+    assert traj.label.shape == (TINY.num_steps, TINY.num_envs) and returns.shape == traj.label.shape
+    # the first step's observations are the runner's envs: their labels are the oracle's on those states
+    np.testing.assert_array_equal(traj.label[0], jax.vmap(oracle_action)(runner.env.env))
+    assert float(stats["oracle_prob"]) == 0.5
+
+
+def test_loss_is_cross_entropy_to_the_labels():
+    fns = imitate.make_imitation(TINY.replace(label_smoothing=0.0, vf_coef=0.0))
+    runner = fns.init_runner(jax.random.key(1))
+    _, traj, returns, _ = jax.jit(fns.rollout)(runner)
+    obs = jax.tree.map(lambda x: x[0], traj.obs)
+    total, aux = imitate._loss(fns.setup, runner.params, (obs, traj.label[0], returns[0]))
+    pi, _ = fns.setup.model.apply({"params": runner.params}, obs, fns.setup.mission_table(runner.params))
+    expected = -jnp.take_along_axis(jax.nn.log_softmax(pi.logits), traj.label[0][:, None], axis=1).mean()
+    np.testing.assert_allclose(total, expected, rtol=1e-5)
+    assert 0.0 <= float(aux["agreement"]) <= 1.0
+
+
+@pytest.mark.slow
+def test_a_short_run_learns_to_agree_with_the_oracle(tmp_path):
+    metrics = imitate.train(TINY, tmp_path / "run", log=lambda _: None)
+    with open(tmp_path / "run" / "curve.csv") as f:
+        first = next(csv.DictReader(f))
+    # the learner's own choices on its own states, against the oracle's: at init vs after 24 updates
+    assert float(first["learner_agreement"]) < 0.3 and metrics["learner_agreement"] > 0.5, (first, metrics)
+    assert metrics["oracle_prob"] == 0.0
+    model, params, restored = load_model(tmp_path / "run")
+    assert ckpt.trained_task(restored.config) == "goto_goal"
+    assert imitate.ImitateConfig.from_dict(restored.config["imitate"]) == TINY
+    assert (tmp_path / "run" / "curve.png").stat().st_size > 1000

@@ -1,0 +1,256 @@
+"""Imitation of the BFS oracle by the executor network: online DAgger from a privileged teacher.
+
+    python train/imitate.py --task all --steps 30000000                  # subtask worlds, from random init
+    python train/imitate.py --task all --start-states runs/starts.npz    # plus complex-mission hand-overs
+    python train/ppo.py --task all --init-from runs/imitate-all-s42 --ent-coef 0 ...  # then PPO fine-tuning
+
+`train/oracle.py` plans shortest paths on the full state; the network sees only its 7x7 frame
+stack. Every update, the envs are stepped by a mixture of the two (the oracle's action with
+probability `oracle_prob`, decaying linearly to 0 over the first `oracle_decay` of the run,
+else the learner's own, greedy by default: the behaviour that is evaluated), and every visited
+state is labelled with the oracle's action. The learner is then trained on that batch for
+`num_epochs` x `num_minibatches` Adam steps of cross-entropy to the label (smoothed by
+`label_smoothing`), so the data always comes from the learner's current state distribution
+(DAgger's aggregation replaced by always-fresh on-policy batches). The critic regresses the
+batch's GAE returns (`vf_coef`), so a PPO fine-tune starts from a fitted value function.
+Why one-hot labels with smoothing, and what imitation of a full-state teacher cannot give:
+docs/DESIGN.md, "Imitating the oracle".
+
+Everything else (the pool of layouts, `--start-states` hand-over starts, sharding over
+devices, checkpoints, `--resume`, signals, CSV and plot) is PPO's: `ImitateConfig` extends
+`PPOConfig` (its PPO-only fields, the clip ranges and entropy bonus, are unused) and the host
+loop is train/update_loop.py's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):  # `python train/imitate.py`: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+from jax.sharding import PartitionSpec as P
+
+from jaxgrid import wrappers as W
+from train import curves, update_loop
+from train.network import ActorCritic
+from train.oracle import oracle_action
+from train.ppo_algorithm import gae, learning_rate, shuffled_indices
+from train.ppo_config import PPOConfig
+from train.ppo_update import PPOFunctions, Runner, UpdateSetup, _record_episodes
+
+
+def _field(default, help: str, **meta):
+    return dataclasses.field(default=default, metadata=dict(help=help, **meta))
+
+
+@dataclasses.dataclass(frozen=True)
+class ImitateConfig(PPOConfig):
+    """One imitation run: PPOConfig's world, batch shape, optimiser and network, plus the mixture and the loss."""
+
+    oracle_prob: float = _field(0.5, "probability that the oracle's action is executed at the start")
+    oracle_decay: float = _field(0.3, "share of the run over which that probability decays linearly to 0")
+    learner_greedy: bool = _field(True, "the learner acts by its argmax (else it samples)")
+    label_smoothing: float = _field(0.02, "label smoothing of the oracle's one-hot action")
+    vf_coef: float = _field(0.5, "weight of the critic's regression on the GAE returns")
+    num_epochs: int = _field(16, "epochs over each batch: labels are dear (the oracle), Adam steps cheap",
+                             aliases=("--epochs",))  # fmt: skip
+    lr_init: float = _field(3e-3, "Adam learning rate at the first update (linear decay)")
+    lr_final: float = _field(3e-4, "learning rate at the last update")
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name in ("oracle_prob", "label_smoothing"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        if not 0.0 < self.oracle_decay <= 1.0:
+            raise ValueError(f"oracle_decay must be in (0, 1], got {self.oracle_decay}")
+
+    def oracle_prob_at(self, update):
+        """The mixture probability at `update` (0-based; traced or int)."""
+        frac = jnp.minimum(update / max(self.oracle_decay * self.num_updates, 1.0), 1.0)
+        return self.oracle_prob * (1.0 - frac)
+
+
+@struct.dataclass
+class Labelled:
+    """One rollout step of all envs: what the learner saw, what the oracle would do, and the episode bookkeeping."""
+
+    obs: W.StackedObservation
+    label: jax.Array  # (N,) int32, the oracle's action
+    learner_action: jax.Array  # (N,) int32, the learner's own choice (executed or not)
+    value: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    episode_return: jax.Array
+    episode_length: jax.Array
+
+
+def rollout(s: UpdateSetup, runner: Runner):
+    """num_steps of all envs under the oracle/learner mixture -> (runner, steps (T, N), returns (T, N), stats)."""
+    cfg, params, n_envs = s.cfg, runner.params, s.cfg.num_envs
+    table = s.mission_table(params)
+    vstep = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
+    beta = cfg.oracle_prob_at(runner.update)
+
+    def step(carry, _):
+        env, ep_return, ep_length, boot_obs, key = carry
+        key, k_act, k_mix, k_env = jax.random.split(key, 4)
+        pi, value = s.model.apply({"params": params}, env.obs, table)
+        mine = jnp.argmax(pi.logits, axis=-1) if cfg.learner_greedy else pi.sample(seed=k_act)
+        label = jax.vmap(oracle_action)(env.env)
+        action = jnp.where(jax.random.uniform(k_mix, (n_envs,)) < beta, label, mine).astype(jnp.int32)
+        env_next, _, reward, terminated, truncated, info = vstep(
+            jax.random.split(k_env, n_envs), env, action, s.env_params, runner.pool
+        )
+        boot = truncated & ~terminated
+        boot_obs = jax.tree.map(
+            lambda new, old: jnp.where(boot.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
+            info["final_obs"], boot_obs,
+        )
+        ep_return, ep_length = ep_return + reward, ep_length + 1
+        rec = Labelled(env.obs, label, mine.astype(jnp.int32), value, reward, terminated, truncated, ep_return, ep_length)
+        ended = terminated | truncated
+        return (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot_obs, key), rec
+
+    key, k_roll = jax.random.split(runner.key)
+    carry0 = (runner.env, runner.ep_return, runner.ep_length, runner.env.obs, k_roll)
+    (env, ep_return, ep_length, boot_obs, _), traj = jax.lax.scan(step, carry0, None, cfg.num_steps)
+    last_value = s.model.apply({"params": params}, env.obs, table, method=ActorCritic.value)
+    boot_value = s.model.apply({"params": params}, boot_obs, table, method=ActorCritic.value)
+    _, returns = gae(traj.reward, traj.value, traj.terminated, traj.truncated, boot_value, last_value,
+                     cfg.gamma, cfg.gae_lambda)  # fmt: skip
+    runner, stats = _record_episodes(runner.replace(env=env, ep_return=ep_return, ep_length=ep_length, key=key), traj)
+    stats.update(oracle_prob=beta, learner_agreement=(traj.learner_action == traj.label).mean())
+    return runner, traj, returns, stats
+
+
+def _loss(s: UpdateSetup, params, mb):
+    obs, label, returns = mb
+    cfg = s.cfg
+    pi, value = s.model.apply({"params": params}, obs, s.mission_table(params))
+    n = pi.logits.shape[-1]
+    target = optax.smooth_labels(jax.nn.one_hot(label, n), cfg.label_smoothing)
+    ce = optax.softmax_cross_entropy(pi.logits, target).mean()
+    v_loss = jnp.square(returns - value).mean()
+    agreement = (jnp.argmax(pi.logits, axis=-1) == label).mean()
+    return ce + cfg.vf_coef * v_loss, dict(ce=ce, v_loss=v_loss, agreement=agreement)
+
+
+def learn(s: UpdateSetup, runner: Runner, traj: Labelled, returns):
+    """num_epochs x num_minibatches Adam steps of cross-entropy to the oracle's labels -> (runner, metrics)."""
+    cfg = s.cfg
+    batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), (traj.obs, traj.label, returns))
+    batch = jax.tree.map(lambda x: s.constrain(x, P()), batch)  # as PPO's learn: one all-gather per update
+
+    def minibatch_step(carry, mb):
+        params, opt_state = carry
+        (total, aux), grads = jax.value_and_grad(functools.partial(_loss, s), has_aux=True)(params, mb)
+        updates, opt_state = s.tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), dict(aux, total_loss=total,
+                                                                        grad_norm=optax.global_norm(grads))
+
+    def epoch(carry, key):
+        perm = shuffled_indices(key, cfg.batch_size).reshape(cfg.num_minibatches, cfg.minibatch_size)
+        perm = s.constrain(perm, P(None, "data"))
+        return jax.lax.scan(minibatch_step, carry, jax.tree.map(lambda x: s.constrain(x[perm], P(None, "data")), batch))
+
+    key, k_epochs = jax.random.split(runner.key)
+    (params, opt_state), losses = jax.lax.scan(
+        epoch, (runner.params, runner.opt_state), jax.random.split(k_epochs, cfg.num_epochs)
+    )
+    metrics = jax.tree.map(jnp.mean, losses)
+    var_ret = returns.var()
+    metrics["explained_var"] = jnp.where(var_ret > 0, 1 - (returns - traj.value).var() / var_ret, 0.0)
+    metrics["lr"] = learning_rate(cfg, runner.update, cfg.num_updates)
+    return runner.replace(params=params, opt_state=opt_state, key=key, update=runner.update + 1), metrics
+
+
+def update(s: UpdateSetup, runner: Runner, hp=None):
+    """One imitation update: a labelled rollout, then the learning epochs (`hp` is unused)."""
+    runner, traj, returns, stats = rollout(s, runner)
+    runner, metrics = learn(s, runner, traj, returns)
+    return runner, dict(metrics, **stats)
+
+
+class ImitationFunctions(PPOFunctions):
+    """PPOFunctions whose update is imitation's (the pool, init, refresh and jitted forms are PPO's)."""
+
+    def __init__(self, setup: UpdateSetup):
+        super().__init__(setup)
+        self.rollout = functools.partial(rollout, setup)
+        self.learn = functools.partial(learn, setup)
+        self.update = functools.partial(update, setup)
+
+
+@functools.lru_cache(maxsize=8)
+def make_imitation(cfg: ImitateConfig, mesh=None) -> ImitationFunctions:
+    return ImitationFunctions(UpdateSetup.build(cfg, mesh))
+
+
+LOSS_KEYS = ("total_loss", "ce", "v_loss", "grad_norm", "explained_var")
+CSV_FIELDS = ("lr", "mean_return", "success", "mean_length", "episodes", "oracle_prob", "learner_agreement",
+              "agreement") + LOSS_KEYS  # fmt: skip
+
+
+def plot_curve(csv_path: Path, png_path: Path, title: str):
+    """Mean reward x 100 and success of the training episodes, the learner's agreement with the oracle, the losses."""
+    col = curves.read_columns(csv_path)
+    if col is None:
+        return
+    steps = col["env_steps"]
+    fig, (a, b, c) = curves.new_figure(3, (15, 4))
+    a.plot(steps, 100 * col["mean_return"], label="mean reward x100")
+    a.plot(steps, 100 * col["success"], label="success %", alpha=0.6)
+    a.plot(steps, 100 * col["oracle_prob"], label="oracle's share of actions %", ls="--")
+    a.set_ylim(0, 100)
+    a.set_title(f"{title}: last 100 training episodes")
+    b.plot(steps, 100 * col["learner_agreement"], label="on its own states (rollout)")
+    b.plot(steps, 100 * col["agreement"], label="on the batch (after training)")
+    b.set_ylim(0, 100)
+    b.set_title("argmax agreement with the oracle, %")
+    for k in ("ce", "v_loss"):
+        c.plot(steps, col[k], label=k)
+    c.set_yscale("log")
+    c.set_title("losses")
+    for ax in (a, b, c):
+        ax.set_xlabel("env steps")
+        ax.legend()
+        ax.grid(alpha=0.3)
+    curves.save_png(fig, png_path)
+
+
+def _progress(m: dict, i: int) -> str:
+    return (
+        f"oracle {m['oracle_prob'][i]:.2f} | agree own {m['learner_agreement'][i]:.3f} batch {m['agreement'][i]:.3f} | "
+        f"ce {m['ce'][i]:.4f} vf {m['v_loss'][i]:.4f}"
+    )
+
+
+IMITATE = update_loop.Algorithm(
+    name="imitate", script="train/imitate.py", description="Train a jaxgrid executor by imitating the BFS oracle.",
+    config_cls=ImitateConfig, make_update=make_imitation, csv_fields=CSV_FIELDS, loss_keys=LOSS_KEYS,
+    progress=_progress, plot=plot_curve,
+)  # fmt: skip
+
+
+def train(cfg: ImitateConfig, out, **kwargs) -> dict:
+    """Run (or continue) an imitation run writing into `out` (train/update_loop.py's `train`)."""
+    return update_loop.train(IMITATE, cfg, out, **kwargs)
+
+
+def main(argv=None) -> int:
+    """Exit codes as train/ppo.py's."""
+    return update_loop.main(IMITATE, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
