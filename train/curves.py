@@ -42,6 +42,14 @@ def new_figure(ncols: int, figsize: tuple[float, float], nrows: int = 1):
     return plt.subplots(nrows, ncols, figsize=figsize)
 
 
+def finish_axes(axes, xlabel: str):
+    """The x label, a legend and a light grid on every axis."""
+    for ax in axes:
+        ax.set_xlabel(xlabel)
+        ax.legend()
+        ax.grid(alpha=0.3)
+
+
 def save_png(fig, png_path: Path):
     import matplotlib.pyplot as plt
 

@@ -44,7 +44,7 @@ from train.network import ActorCritic
 from train.oracle import oracle_action
 from train.ppo_algorithm import gae, learning_rate, shuffled_indices
 from train.ppo_config import PPOConfig
-from train.ppo_update import PPOFunctions, Runner, UpdateSetup, _record_episodes
+from train.ppo_update import PPOFunctions, Runner, UpdateSetup, _record_episodes, keep_final_obs
 
 
 def _field(default, help: str, **meta):
@@ -111,11 +111,7 @@ def rollout(s: UpdateSetup, runner: Runner):
         env_next, _, reward, terminated, truncated, info = vstep(
             jax.random.split(k_env, n_envs), env, action, s.env_params, runner.pool
         )
-        boot = truncated & ~terminated
-        boot_obs = jax.tree.map(
-            lambda new, old: jnp.where(boot.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-            info["final_obs"], boot_obs,
-        )
+        boot_obs = keep_final_obs(boot_obs, info["final_obs"], terminated, truncated)
         ep_return, ep_length = ep_return + reward, ep_length + 1
         rec = Labelled(env.obs, label, mine.astype(jnp.int32), value, reward, terminated, truncated, ep_return, ep_length)
         ended = terminated | truncated
@@ -221,10 +217,7 @@ def plot_curve(csv_path: Path, png_path: Path, title: str):
         c.plot(steps, col[k], label=k)
     c.set_yscale("log")
     c.set_title("losses")
-    for ax in (a, b, c):
-        ax.set_xlabel("env steps")
-        ax.legend()
-        ax.grid(alpha=0.3)
+    curves.finish_axes((a, b, c), "env steps")
     curves.save_png(fig, png_path)
 
 

@@ -58,10 +58,7 @@ def plot_curve(csv_path: Path, png_path: Path, title: str):
     for k in ("pg_loss", "v_loss", "approx_kl"):
         c.plot(steps, col[k], label=k)
     c.set_title("losses")
-    for ax in (a, b, c):
-        ax.set_xlabel("env steps")
-        ax.legend()
-        ax.grid(alpha=0.3)
+    curves.finish_axes((a, b, c), "env steps")
     curves.save_png(fig, png_path)
 
 

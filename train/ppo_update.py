@@ -164,12 +164,7 @@ def rollout(s: UpdateSetup, runner: Runner, hp: Hyperparams | None = None):
         env_next, _, reward, terminated, truncated, info = vstep(
             jax.random.split(k_env, n_envs), env, action, s.env_params, runner.pool
         )
-        # truncated-not-terminated: keep the final obs to bootstrap from (<= 1 per env per rollout)
-        boot = truncated & ~terminated
-        boot_obs = jax.tree.map(
-            lambda new, old: jnp.where(boot.reshape((-1,) + (1,) * (new.ndim - 1)), new, old),
-            info["final_obs"], boot_obs,
-        )
+        boot_obs = keep_final_obs(boot_obs, info["final_obs"], terminated, truncated)
         ep_return = ep_return + reward
         ep_length = ep_length + 1
         tr = Transition(env.obs, action, log_prob, value, reward, terminated, truncated, ep_return, ep_length)
@@ -188,6 +183,15 @@ def rollout(s: UpdateSetup, runner: Runner, hp: Hyperparams | None = None):
     )
     runner, stats = _record_episodes(runner.replace(env=env, ep_return=ep_return, ep_length=ep_length, key=key), traj)
     return runner, traj, advantages, returns, stats
+
+
+def keep_final_obs(boot_obs, final_obs, terminated, truncated):
+    """`boot_obs` with the final observation of every truncated-not-terminated episode written
+    in: what GAE bootstraps from (an env truncates at most once per rollout of <= max_steps steps)."""
+    boot = truncated & ~terminated
+    return jax.tree.map(
+        lambda new, old: jnp.where(boot.reshape((-1,) + (1,) * (new.ndim - 1)), new, old), final_obs, boot_obs
+    )
 
 
 def _record_episodes(runner: Runner, traj: Transition):
