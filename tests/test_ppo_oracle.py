@@ -98,3 +98,27 @@ def test_oracle_solves_generated_complex_layouts():
     for row in rows:
         assert row["success_pct"] == 100.0, row
         assert row["reward_x100"] > 85, row
+
+
+def test_early_stopped_distances_give_the_fixed_points_action():
+    """The oracle stops its distance sweeps once the agent's three successor values are exact; on
+    states along random-ish walks (the oracle's path with a third of the actions random) in the
+    subtask and complex worlds, every action equals the one from the sweeps' fixed point."""
+    import jax.numpy as jnp
+
+    from train.oracle import oracle_action
+
+    early = jax.jit(jax.vmap(oracle_action))
+    full = jax.jit(jax.vmap(lambda s: oracle_action(s, early_stop=False)))
+    step = jax.jit(jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None)))
+    for task, seed in (("all", 0), ("complex", 1)):
+        params = jaxgrid.params_for_task(task)
+        states, _ = eval_layouts(params, jax.random.split(jax.random.key(seed), 128))
+        key = jax.random.key(seed)
+        for t in range(40):
+            a_early, a_full = early(states), full(states)
+            np.testing.assert_array_equal(a_early, a_full, err_msg=f"{task} step {t}")
+            key, k_act, k_mix = jax.random.split(key, 3)
+            random = jax.random.randint(k_act, a_full.shape, 0, jaxgrid.NUM_ACTIONS)
+            action = jnp.where(jax.random.uniform(k_mix, a_full.shape) < 0.3, random, a_full).astype(jnp.int32)
+            states = step(None, states, action, params)[0]

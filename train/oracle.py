@@ -102,20 +102,33 @@ def target_poses(targets: jax.Array, standable: jax.Array) -> jax.Array:
     return jnp.stack([_shift(targets, int(dx), int(dy)) & standable for dx, dy in DIR_TO_VEC])
 
 
-def pose_distances(cost: jax.Array, goal_poses: jax.Array, standable: jax.Array) -> jax.Array:
-    """(4, 11, 11) steps from each pose to the nearest goal pose (>= INF where unreachable)."""
-    d0 = jnp.where(goal_poses, 0.0, INF)
+def pose_distances(cost: jax.Array, goal_poses: jax.Array, standable: jax.Array, exact_enough=None) -> jax.Array:
+    """(4, 11, 11) steps from each pose to the nearest goal pose (>= INF where unreachable).
 
-    def body(carry):
-        d, _, i = carry
+    Synchronous relaxation from the goal poses: after i sweeps every pose whose estimate is <= i
+    is exact (an estimate is the cost of a real path, and a path of cost c has <= c edges).
+    `exact_enough(d, i) -> bool` may stop the sweeps early, once the values a caller reads are
+    exact (`oracle_action`: the agent's three successors); without it they run to the fixed point."""
+    d0 = jnp.where(goal_poses, 0.0, INF)
+    stop = (lambda d, i: jnp.bool_(False)) if exact_enough is None else exact_enough
+
+    def sweep(d):
         left = 1.0 + jnp.roll(d, 1, axis=0)  # turning left: dir -> dir - 1
         right = 1.0 + jnp.roll(d, -1, axis=0)
         fwd = jnp.stack([_shift(cost + d[k], int(dx), int(dy)) for k, (dx, dy) in enumerate(DIR_TO_VEC)])
         new = jnp.where(standable[None], jnp.minimum(jnp.minimum(d, fwd), jnp.minimum(left, right)), INF)
-        new = jnp.minimum(new, INF)
+        return jnp.minimum(new, INF)
+
+    def body(carry):
+        d, _, i = carry
+        new = sweep(d)
         return new, jnp.any(new != d), i + 1
 
-    return jax.lax.while_loop(lambda c: c[1] & (c[2] < MAX_ITERS), body, (d0, jnp.bool_(True), 0))[0]
+    def cond(carry):
+        d, changed, i = carry
+        return changed & (i < MAX_ITERS) & ~stop(d, i)
+
+    return jax.lax.while_loop(cond, body, (d0, jnp.bool_(True), 0))[0]
 
 
 def _goal_objective(state: EnvState, cost: jax.Array):
@@ -188,8 +201,9 @@ def _by_front_cell(front_kind):
     )
 
 
-def oracle_action(state: EnvState, params: EnvParams | None = None) -> jax.Array:
-    """The expert's action () int32 in `state` (one env; vmap for many)."""
+def oracle_action(state: EnvState, params: EnvParams | None = None, early_stop: bool = True) -> jax.Array:
+    """The expert's action () int32 in `state` (one env; vmap for many). `early_stop=False` runs the
+    distance sweeps to their fixed point (the same action, slower: the reference the tests compare with)."""
     del params  # the dynamics the oracle plans with are MiniGrid's; no parameter changes them
     cost = enter_costs(state)
     ax, ay, ad = state.agent_pos[0], state.agent_pos[1], state.agent_dir
@@ -197,12 +211,18 @@ def oracle_action(state: EnvState, params: EnvParams | None = None) -> jax.Array
     standable = (cost < INF) | agent
     targets, final_action, finished = objective(state, cost)
     goals = target_poses(targets, standable)
-    dist = pose_distances(cost, goals, standable)
-
     front = state.agent_pos + jnp.asarray(DIR_TO_VEC)[ad]
     fx, fy = front[0], front[1]
+
+    def successor_values(d):  # forward, left, right: step cost + the successor pose's distance
+        return jnp.stack([cost[fx, fy] + d[ad, fx, fy], 1.0 + d[(ad + 3) % 4, ax, ay], 1.0 + d[(ad + 1) % 4, ax, ay]])
+
+    # after i sweeps the smallest value m is exact once m - 1 <= i, and every value still inexact is
+    # then > i + 1 >= m: the argmin (and its tie-break) is that of the fixed point
+    exact_enough = (lambda d, i: jnp.min(successor_values(d)) <= i + 1) if early_stop else None
+    dist = pose_distances(cost, goals, standable, exact_enough)
     front_kind, front_door = state.grid[fx, fy, 0], state.grid[fx, fy, 2]
-    q = jnp.stack([cost[fx, fy] + dist[ad, fx, fy], 1.0 + dist[(ad + 3) % 4, ax, ay], 1.0 + dist[(ad + 1) % 4, ax, ay]])
+    q = successor_values(dist)
     best = jnp.argmin(q)  # ties: forward first
     door_in_way = (front_kind == DOOR) & (front_door != DOOR_OPEN)
     move = jnp.array([FORWARD, LEFT, RIGHT])[best]
