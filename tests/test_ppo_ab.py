@@ -43,7 +43,8 @@ def test_a_ref_before_the_split_loads_its_one_module():
 def test_the_refs_network_is_what_its_ppo_imports():
     old = ppo_ab.load_at("HEAD", ("train/network.py", *ppo_ab.PPO_MODULES))
     assert sys.modules["train_ppo_update_at_HEAD"].ActorCritic.__module__ == "train_network_at_HEAD"
-    assert old.NetworkConfig is not network.NetworkConfig
+    assert sys.modules["train_ppo_update_at_HEAD"].ActorCritic is not network.ActorCritic
+    assert old.make_update.__module__ == "train_ppo_update_at_HEAD"
     assert sys.modules["train.network"] is network
 
 
