@@ -44,6 +44,7 @@ def test_every_step_is_labelled_with_the_oracles_action():
     assert float(stats["oracle_prob"]) == 0.5
 
 
+@pytest.mark.slow
 def test_loss_is_cross_entropy_to_the_labels():
     fns = imitate.make_imitation(TINY.replace(label_smoothing=0.0, vf_coef=0.0))
     runner = fns.init_runner(jax.random.key(1))

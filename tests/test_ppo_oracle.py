@@ -100,6 +100,7 @@ def test_oracle_solves_generated_complex_layouts():
         assert row["reward_x100"] > 85, row
 
 
+@pytest.mark.slow
 def test_early_stopped_distances_give_the_fixed_points_action():
     """The oracle stops its distance sweeps once the agent's three successor values are exact; on
     states along random-ish walks (the oracle's path with a third of the actions random) in the
