@@ -21,6 +21,12 @@ import typing
 from typing import Any, Callable
 
 
+def config_field(default, help: str, **meta):
+    """A config dataclass field with its command-line help (and optional `aliases`, `choices`, `metavar`,
+    `parse`, `items` for its flag)."""
+    return dataclasses.field(default=default, metadata=dict(help=help, **meta))
+
+
 def parse_rooms(text: str) -> tuple[int, ...]:
     """'2,3,4' -> (2, 3, 4): the room counts a world draws from (each 1-4)."""
     try:

@@ -8,6 +8,7 @@ import dataclasses
 
 import jaxgrid
 from jaxgrid.missions import KIND_NAMES
+from train.cli import config_field
 
 # The CLI names of the teachers and the committed checkpoints they default to (SPEC Part B
 # 5.1: the fine-tuned pickup and toggle experts were the paper's teachers; ours are all four
@@ -19,10 +20,6 @@ DEFAULT_TEACHERS = {
     "toggle": "checkpoints/toggle_ft",
 }
 NUM_KINDS = len(KIND_NAMES)
-
-
-def _field(default, help: str, **meta):
-    return dataclasses.field(default=default, metadata=dict(help=help, **meta))
 
 
 def parse_kind_weights(items: list[str] | None, option: str = "--kind-weights") -> tuple[float, ...]:
@@ -44,35 +41,35 @@ def parse_kind_weights(items: list[str] | None, option: str = "--kind-weights") 
 class DistillConfig:
     """One distillation run. Learner defaults: SPEC Part B 5.3; the rest are ours."""
 
-    episodes: int = _field(2000, "teacher episodes per subtask kind")
-    num_envs: int = _field(256, "envs per subtask kind run side by side (episodes are collected in chunks of this)")
-    epochs: int = _field(500, "learner epochs on the teacher data")
-    batch_size: int = _field(256, "minibatch size")
-    lr: float = _field(3e-3, "Adam learning rate of the first epoch")
-    lr_decay: float = _field(0.99, "learning-rate factor per epoch (PyTorch's ExponentialLR)")
-    adam_eps: float = _field(1e-8, "Adam epsilon")
-    heldout: float = _field(0.05, "fraction of episodes held out (keep-best is by held-out KL)")
-    successful_only: bool = _field(False, "keep only the teachers' successful episodes (the original's filter)")
-    dagger_rounds: int = _field(0, "DAgger rounds after the teacher-data training", aliases=("--rounds",))
-    dagger_episodes: int | None = _field(None, "learner episodes per kind and round (none: --episodes)")
-    dagger_epochs: int | None = _field(None, "epochs per DAgger round (none: --epochs)")
-    eval_batch: int = _field(4096, "samples per held-out evaluation batch")
-    room_counts: tuple[int, ...] | None = _field(
+    episodes: int = config_field(2000, "teacher episodes per subtask kind")
+    num_envs: int = config_field(256, "envs per subtask kind run side by side (episodes are collected in chunks of this)")
+    epochs: int = config_field(500, "learner epochs on the teacher data")
+    batch_size: int = config_field(256, "minibatch size")
+    lr: float = config_field(3e-3, "Adam learning rate of the first epoch")
+    lr_decay: float = config_field(0.99, "learning-rate factor per epoch (PyTorch's ExponentialLR)")
+    adam_eps: float = config_field(1e-8, "Adam epsilon")
+    heldout: float = config_field(0.05, "fraction of episodes held out (keep-best is by held-out KL)")
+    successful_only: bool = config_field(False, "keep only the teachers' successful episodes (the original's filter)")
+    dagger_rounds: int = config_field(0, "DAgger rounds after the teacher-data training", aliases=("--rounds",))
+    dagger_episodes: int | None = config_field(None, "learner episodes per kind and round (none: --episodes)")
+    dagger_epochs: int | None = config_field(None, "epochs per DAgger round (none: --epochs)")
+    eval_batch: int = config_field(4096, "samples per held-out evaluation batch")
+    room_counts: tuple[int, ...] | None = config_field(
         None, "room counts, e.g. 1 or 2,3,4 (none: the subtask worlds' 2,3,4)", aliases=("--rooms",)
     )
-    kind_weights: tuple[float, ...] = _field(
+    kind_weights: tuple[float, ...] = config_field(
         (1.0,) * NUM_KINDS, "KL weight of each subtask kind, e.g. goto_goal=2 (1 where not given)",
         items=lambda items: parse_kind_weights(items, "--kind-weights"), metavar="KIND=W",
     )  # fmt: skip
     # more distinct episodes of a kind, where a KL weight only repeats the same ones
-    kind_episode_factors: tuple[float, ...] = _field(
+    kind_episode_factors: tuple[float, ...] = config_field(
         (1.0,) * NUM_KINDS, "collect F times --episodes (and --dagger-episodes) episodes of KIND, e.g. goto_goal=3",
         items=lambda items: parse_kind_weights(items, "--kind-episode-factors"), metavar="KIND=F",
     )  # fmt: skip
-    teacher_temperature: float = _field(
+    teacher_temperature: float = config_field(
         1.0, "train on the teachers' distributions at this temperature (< 1 sharpens them towards the greedy action)"
     )
-    seed: int = _field(42, "data, split and init seed")
+    seed: int = config_field(42, "data, split and init seed")
 
     def __post_init__(self):
         for name in ("episodes", "num_envs", "epochs", "batch_size", "eval_batch"):

@@ -40,6 +40,7 @@ from jax.sharding import PartitionSpec as P
 
 from jaxgrid import wrappers as W
 from train import curves, update_loop
+from train.cli import config_field
 from train.network import ActorCritic
 from train.oracle import oracle_action
 from train.ppo_algorithm import gae, learning_rate, shuffled_indices
@@ -47,23 +48,19 @@ from train.ppo_config import PPOConfig
 from train.ppo_update import PPOFunctions, Runner, UpdateSetup, _record_episodes, keep_final_obs
 
 
-def _field(default, help: str, **meta):
-    return dataclasses.field(default=default, metadata=dict(help=help, **meta))
-
-
 @dataclasses.dataclass(frozen=True)
 class ImitateConfig(PPOConfig):
     """One imitation run: PPOConfig's world, batch shape, optimiser and network, plus the mixture and the loss."""
 
-    oracle_prob: float = _field(0.5, "probability that the oracle's action is executed at the start")
-    oracle_decay: float = _field(0.3, "share of the run over which that probability decays linearly to 0")
-    learner_greedy: bool = _field(True, "the learner acts by its argmax (else it samples)")
-    label_smoothing: float = _field(0.02, "label smoothing of the oracle's one-hot action")
-    vf_coef: float = _field(0.5, "weight of the critic's regression on the GAE returns")
-    num_epochs: int = _field(16, "epochs over each batch: labels are dear (the oracle), Adam steps cheap",
+    oracle_prob: float = config_field(0.5, "probability that the oracle's action is executed at the start")
+    oracle_decay: float = config_field(0.3, "share of the run over which that probability decays linearly to 0")
+    learner_greedy: bool = config_field(True, "the learner acts by its argmax (else it samples)")
+    label_smoothing: float = config_field(0.02, "label smoothing of the oracle's one-hot action")
+    vf_coef: float = config_field(0.5, "weight of the critic's regression on the GAE returns")
+    num_epochs: int = config_field(16, "epochs over each batch: labels are dear (the oracle), Adam steps cheap",
                              aliases=("--epochs",))  # fmt: skip
-    lr_init: float = _field(3e-3, "Adam learning rate at the first update (linear decay)")
-    lr_final: float = _field(3e-4, "learning rate at the last update")
+    lr_init: float = config_field(3e-3, "Adam learning rate at the first update (linear decay)")
+    lr_final: float = config_field(3e-4, "learning rate at the last update")
 
     def __post_init__(self):
         super().__post_init__()

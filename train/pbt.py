@@ -41,6 +41,7 @@ from jax.sharding import PartitionSpec as P
 
 from train import checkpoint as ckpt
 from train import cli, curves, distributed
+from train.cli import config_field
 from train.pbt_search import (  # noqa: F401  (re-exported: the search's names are part of this module's API)
     CONTINUOUS, SEARCH_SPACE, Choice, Range, _dtype, _exploit_explore, _from_unit, _unit, copy_agents,
     initial_hparams, pb2_propose, perturb, sample_hparams, select_donors,
@@ -50,20 +51,16 @@ from train.ppo_update import RECENT, Runner, make_mesh, make_update
 from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
 
 
-def _field(default, help: str, **meta):
-    return dataclasses.field(default=default, metadata=dict(help=help, **meta))
-
-
 @dataclasses.dataclass(frozen=True)
 class PBTConfig:
     """One population run; `ppo` is every agent's config (its total_steps is per agent)."""
 
     ppo: PPOConfig
-    population: int = _field(8, "agents")
-    interval: int = _field(20, "updates between exploit/explore rounds")
-    replace_fraction: float = _field(0.25, "share of the agents replaced in each round")
-    resample_p: float = _field(0.25, "probability that explore redraws a copied value from the space")
-    proposal: str = _field("pbt", "explore rule", choices=("pbt", "pb2"))
+    population: int = config_field(8, "agents")
+    interval: int = config_field(20, "updates between exploit/explore rounds")
+    replace_fraction: float = config_field(0.25, "share of the agents replaced in each round")
+    resample_p: float = config_field(0.25, "probability that explore redraws a copied value from the space")
+    proposal: str = config_field("pbt", "explore rule", choices=("pbt", "pb2"))
 
     def __post_init__(self):
         if self.population < 1:

@@ -20,45 +20,42 @@ from flax import struct
 
 import jaxgrid
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
+from train.cli import config_field
 from train.network import NetworkConfig
-
-
-def _field(default, help: str, **meta):
-    return dataclasses.field(default=default, metadata=dict(help=help, **meta))
 
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
     """One training run."""
 
-    task: str = _field("goto_goal", "the world to train in", choices=jaxgrid.TASKS)
-    total_steps: int = _field(20_000_000, "total env steps", aliases=("--steps",))
-    num_envs: int = _field(1024, "envs stepped side by side")
-    num_steps: int = _field(16, "rollout length per env and update")
-    num_epochs: int = _field(4, "epochs over each rollout", aliases=("--epochs",))
-    num_minibatches: int = _field(4, "minibatches per epoch", aliases=("--minibatches",))
-    gamma: float = _field(0.8108071290665859, "discount")
-    gae_lambda: float = _field(0.9452281119742252, "GAE lambda")
-    clip_eps: float = _field(0.1, "policy ratio clip range")
-    clip_vf: float = _field(0.08341734780140342, "value clip range around the old value")
-    ent_coef: float = _field(0.045732238989694494, "entropy bonus weight")
-    vf_coef: float = _field(0.8177283657817492, "value loss weight")
-    max_grad_norm: float = _field(0.5215982006116593, "global gradient-norm clip")
-    lr_init: float = _field(3e-4, "Adam learning rate at the first update (linear decay)")
-    lr_final: float = _field(3e-6, "learning rate at the last update")
-    adam_eps: float = _field(1e-8, "Adam epsilon")
-    normalize_advantage: bool = _field(True, "normalise advantages per minibatch")
-    pool_size: int = _field(4096, "pre-generated layouts episodes reset from")
-    pool_refresh: int = _field(256, "fresh layouts written into the pool after every update")
-    seed: int = _field(42, "PRNG seed")
-    room_counts: tuple[int, ...] | None = _field(
+    task: str = config_field("goto_goal", "the world to train in", choices=jaxgrid.TASKS)
+    total_steps: int = config_field(20_000_000, "total env steps", aliases=("--steps",))
+    num_envs: int = config_field(1024, "envs stepped side by side")
+    num_steps: int = config_field(16, "rollout length per env and update")
+    num_epochs: int = config_field(4, "epochs over each rollout", aliases=("--epochs",))
+    num_minibatches: int = config_field(4, "minibatches per epoch", aliases=("--minibatches",))
+    gamma: float = config_field(0.8108071290665859, "discount")
+    gae_lambda: float = config_field(0.9452281119742252, "GAE lambda")
+    clip_eps: float = config_field(0.1, "policy ratio clip range")
+    clip_vf: float = config_field(0.08341734780140342, "value clip range around the old value")
+    ent_coef: float = config_field(0.045732238989694494, "entropy bonus weight")
+    vf_coef: float = config_field(0.8177283657817492, "value loss weight")
+    max_grad_norm: float = config_field(0.5215982006116593, "global gradient-norm clip")
+    lr_init: float = config_field(3e-4, "Adam learning rate at the first update (linear decay)")
+    lr_final: float = config_field(3e-6, "learning rate at the last update")
+    adam_eps: float = config_field(1e-8, "Adam epsilon")
+    normalize_advantage: bool = config_field(True, "normalise advantages per minibatch")
+    pool_size: int = config_field(4096, "pre-generated layouts episodes reset from")
+    pool_refresh: int = config_field(256, "fresh layouts written into the pool after every update")
+    seed: int = config_field(42, "PRNG seed")
+    room_counts: tuple[int, ...] | None = config_field(
         None, "room counts to draw from, e.g. 1 or 2,3,4 (none: the task's)", aliases=("--rooms",)
     )
-    start_states: str | None = _field(
+    start_states: str | None = config_field(
         None, "also start episodes from the fixed states in this file (train/start_states.py)", metavar="FILE"
     )
-    start_fraction: float = _field(0.5, "share of the episodes that start from --start-states")
-    network: NetworkConfig = _field(NetworkConfig(), "the executor's layer sizes")
+    start_fraction: float = config_field(0.5, "share of the episodes that start from --start-states")
+    network: NetworkConfig = config_field(NetworkConfig(), "the executor's layer sizes")
 
     def __post_init__(self):
         if self.task not in jaxgrid.TASKS:
