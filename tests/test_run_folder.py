@@ -64,12 +64,15 @@ def test_checkpoint_timer():
     assert not loop.checkpoint_due()
 
 
-def test_a_used_folder_is_refused_and_stale_csvs_removed(tmp_path):
-    folder = RunFolder(tmp_path / "run", "[t]")
+def test_a_used_folder_is_refused_and_stale_csvs_set_aside(tmp_path):
+    lines = []
+    folder = RunFolder(tmp_path / "run", "[t]", log=lines.append)
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "curve.csv").write_text("a\n1\n")
-    folder.start_fresh(csv_names=("curve.csv",))
-    assert not (tmp_path / "run" / "curve.csv").exists()
+    (tmp_path / "run" / "population.csv").write_text("a\n")  # a header only: nothing to keep
+    folder.start_fresh(csv_names=("curve.csv", "population.csv"))
+    assert not (tmp_path / "run" / "curve.csv").exists() and not (tmp_path / "run" / "population.csv").exists()
+    assert (tmp_path / "run" / "curve.csv.bak").read_text() == "a\n1\n" and len(lines) == 1
     (tmp_path / "run" / "last").mkdir()
     with pytest.raises(ckpt.CheckpointError, match="already holds checkpoints"):
         folder.start_fresh(also_refuse=("last",))

@@ -7,8 +7,13 @@ Layout (one orbax step directory per save, inside a run's `ckpt/` folder):
                        /config      JSON: {"format", "network": NetworkConfig, "task", and the trainer's
                                     own config: "ppo" (PPOConfig fields), "pbt" or "distill"}
                        /meta        JSON: {"env_steps", "update", "key", "wall_s", ...}
+                       /sha256.json the SHA-256 of every file above, written after orbax finishes
 
-`load(path)` accepts a run directory, its `ckpt/` folder (the latest step is used) or one
+`load(path)` verifies the checksums of the items it reads (a step saved before checksums existed,
+like the older committed models, has no sha256.json and loads unverified; its parameters are
+still checked finite). `--resume` takes the newest step whose checksums hold (`newest_valid_step`).
+
+`load(path)` also accepts a run directory, its `ckpt/` folder (the latest step is used) or one
 step directory, so a committed model can be a copied step directory of any name. Every
 failure (missing path, not a checkpoint, unreadable or corrupt files) is a
 `CheckpointError` whose message names the path; the CLIs print it as one line.
@@ -17,6 +22,8 @@ failure (missing path, not a checkpoint, unreadable or corrupt files) is a
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import logging
 import os
 from pathlib import Path
@@ -29,6 +36,7 @@ import orbax.checkpoint as ocp
 FORMAT = 1
 CKPT_DIR = "ckpt"
 REQUIRED_ITEMS = ("params", "config", "meta")
+CHECKSUMS = "sha256.json"  # {"files": {path relative to the step directory: hex SHA-256}}
 
 
 class CheckpointError(Exception):
@@ -79,7 +87,60 @@ def save(
     with ocp.CheckpointManager(directory, options=options) as manager:
         manager.save(int(env_steps), args=ocp.args.Composite(**items), force=True)
         manager.wait_until_finished()
-    return directory / str(int(env_steps))
+    step_dir = directory / str(int(env_steps))
+    if jax.process_index() == 0:
+        write_checksums(step_dir)
+    return step_dir
+
+
+# --- integrity ---------------------------------------------------------------------------
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def write_checksums(step_dir: Path):
+    """sha256.json for every file of a finished step directory (written to a temporary name,
+    fsynced, then renamed: a reader sees the whole file or none)."""
+    files = {p.relative_to(step_dir).as_posix(): _sha256(p)
+             for p in sorted(step_dir.rglob("*")) if p.is_file() and p.name != CHECKSUMS}  # fmt: skip
+    tmp = step_dir / (CHECKSUMS + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump({"files": files}, f, indent=0)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, step_dir / CHECKSUMS)
+
+
+def verify(step_dir: Path, items=None) -> bool:
+    """Check the step's files against its sha256.json: those of `items` (default: all) and the
+    step's own top-level files. True when verified, False when the step has no checksums (saved
+    before they existed); a CheckpointError naming the step and the first bad file otherwise."""
+    listing = step_dir / CHECKSUMS
+    if not listing.exists():
+        return False
+    where = f"corrupt or unreadable checkpoint at {step_dir}" + (f" (step {step_dir.name})" if step_dir.name.isdigit() else "")
+    try:
+        files = json.loads(listing.read_text()).get("files")
+    except (OSError, ValueError, AttributeError):
+        files = None
+    if not isinstance(files, dict):
+        raise CheckpointError(f"{where}: its {CHECKSUMS} is unreadable")
+    for name, digest in files.items():
+        top = name.split("/", 1)[0]
+        if items is not None and "/" in name and top not in items:
+            continue
+        path = step_dir / name
+        if not path.is_file():
+            raise CheckpointError(f"{where}: {name} is missing")
+        if _sha256(path) != digest:
+            raise CheckpointError(f"{where}: {name} fails its SHA-256 checksum")
+    return True
 
 
 def _step_dirs(directory: Path) -> list[Path]:
@@ -115,12 +176,38 @@ def latest_step_dir(run_dir: str | os.PathLike) -> Path | None:
     return steps[-1] if steps else None
 
 
+def newest_valid_step(run_dir: str | os.PathLike) -> tuple[Path | None, list[tuple[Path, str]]]:
+    """(the newest step directory of a run whose checksums hold, or None; the newer steps
+    skipped as corrupt, newest first, each with the reason)."""
+    directory = Path(run_dir) / CKPT_DIR
+    skipped = []
+    for step_dir in reversed(_step_dirs(directory) if directory.is_dir() else []):
+        try:
+            verify(step_dir)
+            return step_dir, skipped
+        except CheckpointError as e:
+            skipped.append((step_dir, str(e)))
+    return None, skipped
+
+
 def resume_step_dir(run_dir: str | os.PathLike) -> Path:
-    """The newest step directory of a run for `--resume`, or a CheckpointError naming the folder."""
-    step_dir = latest_step_dir(run_dir)
+    """The newest valid step directory of a run for `--resume`, or a CheckpointError naming the folder."""
+    step_dir, skipped = newest_valid_step(run_dir)
     if step_dir is None:
-        raise CheckpointError(f"--resume: no checkpoint under {Path(run_dir) / CKPT_DIR}")
+        why = f": every step is corrupt ({skipped[0][1]})" if skipped else ""
+        raise CheckpointError(f"--resume: no {'valid ' if skipped else ''}checkpoint under {Path(run_dir) / CKPT_DIR}{why}")
     return step_dir
+
+
+def set_aside(step_dir: Path) -> Path:
+    """Rename a corrupt step directory to `corrupt-<step>` (kept for inspection, no longer a step:
+    a resumed run may save that step again)."""
+    target = step_dir.with_name(f"corrupt-{step_dir.name}")
+    n = 1
+    while target.exists():
+        target, n = step_dir.with_name(f"corrupt-{step_dir.name}.{n}"), n + 1
+    step_dir.rename(target)
+    return target
 
 
 def _restore_target(tree):
@@ -145,6 +232,7 @@ def load(path: str | os.PathLike, params_like=None, opt_state_like=None) -> Chec
     step_dir = resolve(path)
     if opt_state_like is not None and not (step_dir / "opt_state").exists():
         raise CheckpointError(f"checkpoint at {step_dir} has no optimiser state (saved params-only), cannot resume")
+    verify(step_dir, REQUIRED_ITEMS + (("opt_state",) if opt_state_like is not None else ()))
     if params_like is None:  # the saved structure, read from the checkpoint's own metadata
         try:
             params_like = ocp.StandardCheckpointer().metadata(step_dir.absolute() / "params").item_metadata.tree

@@ -10,26 +10,66 @@ from pathlib import Path
 import numpy as np
 
 
+def _parse_row(line: str, width: int) -> list[str] | None:
+    """The values of one CSV line, or None when it is torn or garbled (not `width` numbers)."""
+    try:
+        values = next(csv.reader([line]), [])
+        if len(values) != width:
+            return None
+        for v in values:
+            float(v)
+        return values
+    except (csv.Error, ValueError):
+        return None
+
+
+def read_rows(csv_path: Path) -> tuple[list[str], list[dict[str, str]], list[int]]:
+    """(header, the whole rows as dicts, the line numbers of rows dropped as torn or garbled).
+    Every column is a number; a row with too few or too many values, or one that is not a number
+    (what a full disk or a power loss leaves at the end of the file), is dropped."""
+    with open(csv_path, newline="", errors="replace") as f:
+        lines = f.read().splitlines()
+    if not lines:
+        return [], [], []
+    fields = next(csv.reader([lines[0]]), [])
+    rows, dropped = [], []
+    for number, line in enumerate(lines[1:], start=2):
+        values = _parse_row(line, len(fields))
+        if values is None:
+            dropped.append(number)
+        else:
+            rows.append(dict(zip(fields, values)))
+    return fields, rows, dropped
+
+
 def read_columns(csv_path: Path) -> dict[str, np.ndarray] | None:
-    """Every column of the CSV as a float array, or None if it has no rows yet."""
-    with open(csv_path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    """Every column of the CSV as a float array (torn rows left out), or None if it has no rows yet."""
+    fields, rows, _ = read_rows(csv_path)
     if not rows:
         return None
-    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+    return {k: np.array([float(r[k]) for r in rows]) for k in fields}
 
 
-def truncate_rows(csv_path: Path, column: str, last: float):
-    """Drop the rows whose `column` exceeds `last` (on resume: what a killed run logged after its checkpoint)."""
+def truncate_rows(csv_path: Path, column: str, last: float) -> list[int]:
+    """Drop the rows whose `column` exceeds `last` (on resume: what a killed run logged after its
+    checkpoint) and any torn or garbled row; returns the line numbers of those torn rows. The file
+    is rewritten to a temporary name and renamed over the old one."""
     if not csv_path.exists():
-        return
-    with open(csv_path, newline="") as f:
-        reader = csv.DictReader(f)
-        fields, rows = reader.fieldnames, [r for r in reader if float(r[column]) <= last]
-    with open(csv_path, "w", newline="") as f:
+        return []
+    fields, rows, dropped = read_rows(csv_path)
+    if not fields:
+        return dropped
+    if column not in fields:
+        raise ValueError(f"{csv_path}: no {column!r} column in its header {','.join(fields)[:200]}")
+    tmp = csv_path.with_name(csv_path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fields)
         w.writeheader()
-        w.writerows(rows)
+        w.writerows(r for r in rows if float(r[column]) <= last)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, csv_path)
+    return dropped
 
 
 def new_figure(ncols: int, figsize: tuple[float, float], nrows: int = 1):

@@ -211,8 +211,9 @@ def distill(
     """The whole run: collect, train, and the DAgger rounds. Returns the summary (also written to
     out/summary.json), with `stopped` and `exit_code` as train/ppo.py's `train`."""
     out = Path(out)
+    RunFolder(out, "[distill]", log=log).check_writable()  # fail before any work
     if init_from is not None:
-        ckpt.resolve(init_from)  # fail before any work
+        ckpt.resolve(init_from)
     teachers = load_teachers(teacher_paths)
     params = _init_learner(cfg, teachers, init_from, log)
     total_epochs = cfg.epochs + cfg.dagger_rounds * (cfg.dagger_epochs or cfg.epochs)

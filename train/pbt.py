@@ -203,8 +203,9 @@ class PopulationRun:
         self.cfg, self.lead = cfg, distributed.is_main()
         self.say = log if self.lead else (lambda *_: None)
         self.tag = f"[pbt {cfg.ppo.task}]"
-        self.pop = Population(cfg, make_mesh(num_devices))
         self.folder = RunFolder(out, self.tag, self.lead, self.say)
+        self.folder.check_writable()
+        self.pop = Population(cfg, make_mesh(num_devices))
         self.start_update, self.wall0 = self._start(resume)
         self.folder.write_config(dict(pbt=self.cfg.to_dict(), devices=self.pop.mesh.devices.size,
                                       processes=jax.process_count()))  # fmt: skip

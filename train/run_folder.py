@@ -1,9 +1,10 @@
 """The host side every trainer shares (PPO, PBT, distillation): the run folder and the loop
 around the jitted core.
 
-`RunFolder`: resume from the newest checkpoint or refuse a folder that already holds one,
-drop CSV rows a killed run logged after its checkpoint, write config.json with the run's
-metadata (git commit, package versions), append whole CSV rows.
+`RunFolder`: resume from the newest valid checkpoint (corrupt newer steps set aside) or refuse a
+folder that already holds one, drop CSV rows a killed run logged after its checkpoint and torn
+rows, keep the CSVs of a run that saved no checkpoint as `<name>.bak`, write config.json with
+the run's metadata (git commit, package versions), append whole CSV rows (fsynced).
 `HostLoop`: the stop conditions (done, time limit, SIGINT / SIGTERM), when to log and
 checkpoint, and the progress line's speed and ETA (the first call, which compiles, is not
 timed). A trainer's loop body stays its own; the bookkeeping around it is this module.
@@ -17,12 +18,15 @@ from __future__ import annotations
 
 import csv
 import datetime
+import errno
 import importlib.metadata
+import io
 import json
 import os
 import platform
 import signal
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -59,19 +63,26 @@ def run_metadata() -> dict:
 
 
 class CsvLog:
-    """An append-only CSV: the header when the file is new, then whole rows, flushed one by one.
-    `enabled=False` (a process other than 0) writes nothing."""
+    """An append-only CSV: the header when the file is new, then whole rows, each `write` one
+    write call, flushed and fsynced (a crash leaves at most one torn last row, which `cut_csv`
+    drops on resume). `enabled=False` (a process other than 0) writes nothing."""
 
     def __init__(self, path: Path, fields, enabled: bool = True):
-        self.path, self.fields = path, tuple(fields)
+        self.path, self.fields, self.enabled = path, tuple(fields), enabled
         self._file = open(path if enabled else os.devnull, "a", newline="")
-        self._writer = csv.DictWriter(self._file, self.fields)
         if enabled and path.stat().st_size == 0:
-            self._writer.writeheader()
+            self._append(lambda w: w.writeheader())
+
+    def _append(self, fill):
+        text = io.StringIO()
+        fill(csv.DictWriter(text, self.fields))
+        self._file.write(text.getvalue())
+        self._file.flush()
+        if self.enabled:
+            os.fsync(self._file.fileno())
 
     def write(self, *rows: dict):
-        self._writer.writerows(rows)
-        self._file.flush()
+        self._append(lambda w: w.writerows(rows))
 
     def close(self):
         self._file.close()
@@ -84,13 +95,42 @@ class RunFolder:
         self.out, self.tag, self.lead, self.log = Path(out), tag, lead, log
         self._csvs: list[CsvLog] = []
 
+    def check_writable(self):
+        """Fail now, before any compiling, when the folder cannot be written: try a scratch file in
+        it (or, while it does not exist, in its nearest existing parent, creating nothing)."""
+        if not self.lead:
+            return
+        probe = self.out
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        try:
+            if not probe.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR))
+            with tempfile.TemporaryFile(dir=probe):
+                pass
+        except OSError as e:
+            raise ValueError(f"--out {self.out} is not writable: {e.strerror or e}"
+                             + (f" ({probe})" if probe != self.out else "")) from None
+
     def resume_step(self) -> Path:
-        """The newest checkpoint to resume from, or a CheckpointError naming the folder."""
-        return ckpt.resume_step_dir(self.out)
+        """The newest valid checkpoint to resume from, or a CheckpointError naming the folder. Newer
+        steps that fail their checksums are renamed `corrupt-<step>` with a one-line warning."""
+        step_dir = ckpt.resume_step_dir(self.out)
+        _, skipped = ckpt.newest_valid_step(self.out)
+        if skipped:
+            more = f" and {len(skipped) - 1} more corrupt step(s)" if len(skipped) > 1 else ""
+            self.log(f"{self.tag} warning: {skipped[0][1]}{more}; resuming from step {step_dir.name}, "
+                     f"the newest valid one (corrupt steps are renamed corrupt-<step>)")  # fmt: skip
+            if self.lead:
+                for bad, _ in skipped:
+                    ckpt.set_aside(bad)
+        return step_dir
 
     def start_fresh(self, csv_names=(), also_refuse=()):
         """Refuse a folder that holds checkpoints (or any of the subfolders `also_refuse`), then
-        remove the CSVs `csv_names` a previous attempt may have left."""
+        clear the CSVs `csv_names` a previous attempt may have left: one without rows is removed,
+        one with rows (a run stopped before its first checkpoint) is renamed `<name>.bak`
+        (`<name>.bak.1`, ... when taken) with a one-line note, never deleted."""
         if ckpt.latest_step_dir(self.out) is not None or any((self.out / d).exists() for d in also_refuse):
             raise ckpt.CheckpointError(
                 f"{self.out} already holds checkpoints; pass --resume to continue it or choose another --out"
@@ -98,12 +138,31 @@ class RunFolder:
         if self.lead:
             self.out.mkdir(parents=True, exist_ok=True)
             for name in csv_names:
-                (self.out / name).unlink(missing_ok=True)
+                self._set_aside_csv(self.out / name)
+
+    def _set_aside_csv(self, path: Path):
+        if not path.exists():
+            return
+        with open(path, "rb") as f:
+            has_rows = len(f.read().splitlines()) > 1
+        if not has_rows:
+            path.unlink()
+            return
+        target, n = path.with_name(path.name + ".bak"), 1
+        while target.exists():
+            target, n = path.with_name(f"{path.name}.bak.{n}"), n + 1
+        path.rename(target)
+        self.log(f"{self.tag} {path} holds rows of an earlier run that saved no checkpoint; kept as {target.name}")
 
     def cut_csv(self, name: str, column: str, last: float):
-        """Drop the rows of `name` whose `column` exceeds `last`: what a killed run logged after its checkpoint."""
+        """Drop the rows of `name` whose `column` exceeds `last` (what a killed run logged after its
+        checkpoint) and any torn or garbled row, with a one-line warning for those."""
         if self.lead:
-            curves.truncate_rows(self.out / name, column, last)
+            torn = curves.truncate_rows(self.out / name, column, last)
+            if torn:
+                lines = ", ".join(map(str, torn[:3])) + (", ..." if len(torn) > 3 else "")
+                self.log(f"{self.tag} warning: {self.out / name}: dropped {len(torn)} torn or garbled row(s) "
+                         f"(line {lines})")  # fmt: skip
 
     def write_config(self, config: dict):
         """config.json: the run's configuration and `run_metadata()`."""

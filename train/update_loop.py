@@ -136,6 +136,7 @@ def train(
     if updates_per_call < 1:
         raise ValueError(f"updates_per_call must be positive, got {updates_per_call}")
     folder = RunFolder(out, f"[{cfg.task}]", lead, log)
+    folder.check_writable()
     fns = algo.make_update(cfg, mesh)
     runner, start_update, wall0 = _start(cfg, fns, folder, resume, init_from, log)
     folder.write_config({algo.name: cfg.to_dict(), "init_from": init_from, "devices": n_dev,
