@@ -3,8 +3,10 @@
     python -m planner --scene-file FILE|- [--model PATH|NAME] [--mode free|grammar|verified|symbolic] [--json]
 
 Prints the plan (one subtask a line) or, with --json, one JSON record. Exit status:
-0 a plan, 1 no valid plan, 2 unusable input (malformed scene, unusable model, bad
-option). Errors are one line on stderr, never a traceback.
+0 a plan, 1 no valid plan, 2 unusable input (malformed scene, unreadable scene file or
+closed stdin, unusable model, bad option). Errors are one line on stderr, never a
+traceback, and quote at most a short piece of the input. A plan cache directory that
+cannot be written is a warning: the plan is made without the cache.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from planner.base import BackendError, PlanResult
 from planner.decoding import GRAMMAR_STEPS, MODES, DecodeConfig
 from planner.grammar import GrammarError
 from planner.models import ModelError
-from planner.scene_io import SceneParseError, parse_scene
+from planner.scene_io import SceneParseError, clip, parse_scene
 from planner.symbolic import SymbolicPlanner
 
 
@@ -46,7 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+ERROR_CHARS = 400  # the most of an error message printed
+
+
 def read_scene(path: str) -> str:
+    if path == "-" and (sys.stdin is None or sys.stdin.closed):
+        raise UsageError("--scene-file -: stdin is closed; pipe the scene text in or pass a file")
     try:
         text = sys.stdin.read() if path == "-" else open(path, encoding="utf-8").read()
     except OSError as err:
@@ -84,6 +91,9 @@ def make_planner(args):
     config = LlamaConfig(model=args.model, n_threads=args.threads, thinking=args.thinking, decoder=args.decoder,
                          max_tokens=max_tokens, decode=decode)
     cache = None if args.no_cache else PlanCache(args.cache_dir)
+    if cache is not None and (why := cache.unwritable()) is not None:
+        print(f"planner: warning: plan cache off: {why}", file=sys.stderr)
+        cache = None
     return LlamaCppPlanner(config, cache=cache)
 
 
@@ -104,14 +114,14 @@ def main(argv=None) -> int:
         planner = make_planner(args)
         result = planner.plan(text)
     except (UsageError, SceneParseError, ModelError, GrammarError, BackendError) as err:
-        print(f"planner: error: {err}", file=sys.stderr)
+        print(f"planner: error: {clip(str(err), ERROR_CHARS)}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(record(result, planner, args.mode)))
     elif result.ok:
         print("\n".join(result.steps))
     if not result.ok:
-        print(f"planner: no valid plan: {result.error}", file=sys.stderr)
+        print(f"planner: no valid plan: {clip(str(result.error), ERROR_CHARS)}", file=sys.stderr)
         return 1
     return 0
 

@@ -3,7 +3,8 @@
 The key is a sha256 over everything that can change a plan: the canonical scene text
 (which holds the mission), the mission, the model file's hash, the prompt version,
 the grammar text and the decoding parameters. Writes are atomic (write, then rename),
-so concurrent processes never see half a file; an unreadable entry counts as a miss.
+so concurrent processes never see half a file; an unreadable entry counts as a miss, and a
+write that fails (`put` returns False) loses the entry, never the plan.
 """
 
 from __future__ import annotations
@@ -67,13 +68,33 @@ class PlanCache:
         except (OSError, ValueError, KeyError, TypeError):
             return None
 
-    def put(self, key: str, result: PlanResult) -> None:
+    def unwritable(self) -> str | None:
+        """Why plans cannot be stored here (one line), or None when a scratch file can be written."""
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=self.directory, suffix=".tmp")
+            os.close(fd)
+            os.unlink(tmp)
+        except OSError as err:
+            return f"cannot write {self.directory}: {err.strerror or err}"
+        return None
+
+    def put(self, key: str, result: PlanResult) -> bool:
+        """Store a plan; False (and nothing stored) when the directory cannot be written: a cache
+        that fails must not lose the plan it was handed."""
         record = asdict(result)
         record.pop("extra", None)
         record["cached"] = False
         path = self._path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as handle:
-            json.dump(record, handle)
-        os.replace(tmp, path)
+        tmp = None
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+            with os.fdopen(fd, "w") as handle:
+                json.dump(record, handle)
+            os.replace(tmp, path)
+        except OSError:
+            if tmp is not None and os.path.exists(tmp):
+                os.unlink(tmp)
+            return False
+        return True

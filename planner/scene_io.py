@@ -27,8 +27,16 @@ class SceneParseError(ValueError):
     """A scene text that does not follow SPEC Part B 2; the message names the line."""
 
 
+ECHO_CHARS = 80  # how much of a bad line or mission an error message quotes
+
+
+def clip(text: str, limit: int = ECHO_CHARS) -> str:
+    """`text`, or its first `limit` characters and how long it was: error messages stay one short line."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text):,} chars)"
+
+
 def _fail(number: int, line: str, why: str):
-    raise SceneParseError(f"scene line {number}: {line!r}: {why}")
+    raise SceneParseError(f"scene line {number}: {clip(line)!r}: {why}")
 
 
 def parse_item(item: str) -> tuple[str, str] | None:
@@ -90,7 +98,7 @@ def parse_scene(text: str) -> Scene:
         if line.startswith("mission:"):
             mission = _clean_mission(line[len("mission:") :])
             if mission not in MISSION_TO_ID:
-                _fail(number, line, f"unknown mission {mission!r}; expected a subtask of jaxgrid.MISSIONS")
+                _fail(number, line, f"unknown mission {clip(mission)!r}; expected a subtask of jaxgrid.MISSIONS")
             continue
         door = _DOOR_RE.match(line)
         if door:
