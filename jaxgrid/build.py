@@ -42,13 +42,30 @@ from jaxgrid.scene import Door
 from jaxgrid.state import MAX_LISTED, EnvState
 
 
-def _parse_item(item: str) -> tuple[int, int]:
-    if item == "goal":
+OBJECT_TYPES = ("key", "ball", "box")  # what stands in a room (with the goal) and what the agent can carry
+
+
+def _parse_item(item: str, what: str = "object", types=OBJECT_TYPES, goal: bool = True) -> tuple[int, int]:
+    if goal and item == "goal":
         return GOAL, GREEN
-    parts = item.split()
-    if len(parts) != 2 or parts[0] not in COLOUR_TO_IDX or parts[1] not in OBJECT_TO_IDX:
-        raise ValueError(f"cannot build object {item!r}: expected '<colour> <key|ball|box|door>' or 'goal'")
+    parts = item.split() if isinstance(item, str) else []
+    if len(parts) != 2 or parts[0] not in COLOUR_TO_IDX or parts[1] not in types:
+        kinds = "|".join(types)
+        raise ValueError(f"cannot build {what} {item!r}: expected '<colour> <{kinds}>'" + (" or 'goal'" if goal else "")
+                         + f" with a colour of {', '.join(COLOUR_TO_IDX)}")  # fmt: skip
     return OBJECT_TO_IDX[parts[1]], COLOUR_TO_IDX[parts[0]]
+
+
+def _cell(cell, what: str) -> tuple[int, int]:
+    """(x, y) inside the grid, or a ValueError naming `what` (NumPy would wrap a negative index)."""
+    try:
+        x, y = (int(v) for v in cell)
+        ok = all(float(v) == int(v) for v in cell)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok or not (0 <= x < GRID_SIZE and 0 <= y < GRID_SIZE):
+        raise ValueError(f"{what}: cell {cell!r} is not an integer (x, y) inside the {GRID_SIZE}x{GRID_SIZE} grid")
+    return x, y
 
 
 def build_state(
@@ -64,7 +81,12 @@ def build_state(
     step_count: int = 0,
 ) -> EnvState:
     """One env's state. `objects` are (item, (x, y)) or ("<c> box", (x, y), "key") for a filled box;
-    `decoys` are (colour, (x, y)) locked doors inside rooms, never listed."""
+    `decoys` are (colour, (x, y)) locked doors inside rooms, never listed.
+
+    Checked here, outside jit (a ValueError names the bad input): cells inside the grid and free,
+    items of the world's types and colours (key, ball, box, goal; a carried key, ball or box), at
+    most `MAX_LISTED` listed objects (a filled box counts twice), decoys on a free cell of a
+    room's interior, the agent's direction 0-3 (right, down, left, up)."""
     if n_rooms not in ROOM_MAPS:
         raise ValueError(f"n_rooms must be 1-4, got {n_rooms}")
     pairs = DOOR_ROOMS[n_rooms]
@@ -79,31 +101,49 @@ def build_state(
     for d, (door, cell, pair) in enumerate(zip(doors, door_cells, pairs)):
         if set(door.rooms) != {names[pair[0]], names[pair[1]]}:
             raise ValueError(f"door {d} must join {names[pair[0]]!r} and {names[pair[1]]!r}, got {door.rooms}")
+        if door.colour not in COLOUR_TO_IDX:
+            raise ValueError(f"door {d}: unknown colour {door.colour!r}; expected one of {', '.join(COLOUR_TO_IDX)}")
+        cell = _cell(cell, f"door {d}")
         state = DOOR_LOCKED if door.locked else (DOOR_OPEN if open_flags[d] else DOOR_CLOSED)
         grid[cell] = (DOOR, COLOUR_TO_IDX[door.colour], state)
         door_pos[d] = cell
     listed = np.zeros((MAX_LISTED, 2), np.uint8)
     slot = 0
+    n_listed = sum(1 + bool(len(entry) > 2 and entry[2]) for entry in objects)
+    if n_listed > MAX_LISTED:
+        raise ValueError(f"{n_listed} listed objects (a filled box counts twice); the state lists at most {MAX_LISTED}")
     for entry in objects:
-        item, cell = entry[0], tuple(entry[1])
+        item = entry[0]
         obj_type, colour = _parse_item(item)
+        cell = _cell(entry[1], repr(item))
         if grid[cell][0] != EMPTY:
             raise ValueError(f"cell {cell} for {item!r} is not free")
         grid[cell] = (obj_type, colour, 0)
         listed[slot] = (obj_type, colour)
         slot += 1
         if len(entry) > 2 and entry[2]:
+            if obj_type != OBJECT_TO_IDX["box"] or entry[2] not in OBJECT_TYPES:
+                raise ValueError(f"{item!r} cannot hold {entry[2]!r}: only a box holds a key, ball or box")
             box_contents[cell] = OBJECT_TO_IDX[entry[2]]
             listed[slot] = (OBJECT_TO_IDX[entry[2]], colour)
             slot += 1
     for colour, cell in decoys:
-        grid[tuple(cell)] = (DOOR, COLOUR_TO_IDX[colour], DOOR_LOCKED)
-    (ax, ay), direction = agent
+        if colour not in COLOUR_TO_IDX:
+            raise ValueError(f"decoy door: unknown colour {colour!r}; expected one of {', '.join(COLOUR_TO_IDX)}")
+        cell = _cell(cell, f"{colour} decoy door")
+        if room_map[cell] < 0:
+            raise ValueError(f"{colour} decoy door at {cell}: not inside a room (a wall or door cell)")
+        if grid[cell][0] != EMPTY:
+            raise ValueError(f"{colour} decoy door at {cell}: the cell holds an object")
+        grid[cell] = (DOOR, COLOUR_TO_IDX[colour], DOOR_LOCKED)
+    (ax, ay), direction = _cell(agent[0], "agent"), agent[1]
+    if isinstance(direction, (bool, np.bool_)) or not isinstance(direction, (int, np.integer)) or not 0 <= direction <= 3:
+        raise ValueError(f"agent direction must be an integer 0-3 (right, down, left, up), got {direction!r}")
     if grid[ax, ay][0] != EMPTY:
         raise ValueError(f"agent cell {(ax, ay)} is not free")
     carried = np.zeros(3, np.uint8)
     if carrying is not None:
-        carried[:2] = _parse_item(carrying)
+        carried[:2] = _parse_item(carrying, "carried object", goal=False)
     return EnvState(
         grid=jnp.asarray(grid),
         box_contents=jnp.asarray(box_contents),

@@ -22,7 +22,14 @@ def reset(key: jax.Array, params: EnvParams = EnvParams()) -> tuple[EnvState, Ob
 
 
 def step(key: jax.Array, state: EnvState, action, params: EnvParams = EnvParams()):
-    """(state, obs, reward, terminated, truncated, info); `key` is unused (the dynamics are deterministic)."""
+    """(state, obs, reward, terminated, truncated, info); `key` is unused (the dynamics are deterministic).
+
+    Contract (not checked here: this runs under jit and vmap): `action` is an integer 0-6
+    (`ACTION_NAMES`: left, right, forward, pickup, drop, toggle, done), scalar per env. Any other
+    int32 is a no-op that still uses up a step, and a float is cast to int32 (3.7 -> pickup).
+    `state` comes from `reset`, `step` or a checked `build_state` (agent_dir 0-3). Check actions
+    from outside a jitted program before calling, as the gymnax-style env wrapper does.
+    """
     del key
     state, reward, terminated, truncated, info = step_subtask(state, jnp.asarray(action, jnp.int32), params)
     return state, observe(state, params.see_through_walls), reward, terminated, truncated, info

@@ -11,9 +11,13 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import numpy as np
 
 from jaxgrid.constants import MAX_STEPS
 from jaxgrid.missions import KIND_NAMES
+
+# R(n) for every step count is one float32 constant of the jitted step: 400 kB at this bound
+MAX_STEPS_LIMIT = 100_000
 
 TASKS = ("goto_goal", "goto_object", "pickup", "toggle", "all", "complex")
 
@@ -32,6 +36,10 @@ class EnvParams:
     hierarchical: `done` never ends the episode (it hands control back to the caller)
         and stepping onto the goal pays the reward whatever the subtask.
     see_through_walls: the original's view; False gives MiniGrid's exact occlusion.
+    max_steps: the episode budget, 1 to `MAX_STEPS_LIMIT`.
+
+    Every field is type-checked (a bool field takes only True or False, `max_steps` only an
+    integer): a TypeError or ValueError names the field.
     """
 
     room_counts: tuple[int, ...] = (2, 3, 4)
@@ -47,25 +55,40 @@ class EnvParams:
     max_steps: int = MAX_STEPS
 
     def __post_init__(self):
-        if not self.room_counts or any(n not in (1, 2, 3, 4) for n in self.room_counts):
+        for name in ("room_counts", "subtasks"):
+            if not isinstance(getattr(self, name), tuple):
+                raise TypeError(f"{name} must be a tuple, got {type(getattr(self, name)).__name__} {getattr(self, name)!r}")
+        if not self.room_counts or any(not _is_int(n) or n not in (1, 2, 3, 4) for n in self.room_counts):
             raise ValueError(f"room_counts must be a non-empty subset of (1, 2, 3, 4), got {self.room_counts!r}")
         if len(set(self.room_counts)) != len(self.room_counts):
             raise ValueError(f"room_counts has duplicates: {self.room_counts!r}")
-        unknown = [s for s in self.subtasks if s not in KIND_NAMES]
+        unknown = [s for s in self.subtasks if not isinstance(s, str) or s not in KIND_NAMES]
         if not self.subtasks or unknown:
             raise ValueError(f"unknown subtask kinds {unknown!r}; expected a non-empty subset of {KIND_NAMES}")
+        for name in ("all_doors_open", "decoy_doors", "key_used_up", "hierarchical", "see_through_walls"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise TypeError(f"{name} must be a bool (True or False), got {getattr(self, name)!r}")
         for name in ("p_locked", "p_open", "p_key_in_box"):
             value = getattr(self, name)
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise TypeError(f"{name} must be a number, got {value!r}")
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must be a probability in [0, 1], got {value!r}")
-        if not isinstance(self.max_steps, int) or self.max_steps <= 0:
-            raise ValueError(f"max_steps must be a positive integer, got {self.max_steps!r}")
+        if not _is_int(self.max_steps):
+            raise TypeError(f"max_steps must be an integer, got {self.max_steps!r}")
+        if not 0 < self.max_steps <= MAX_STEPS_LIMIT:
+            raise ValueError(f"max_steps must be in [1, {MAX_STEPS_LIMIT:,}] (the reward table is baked into "
+                             f"the program), got {self.max_steps!r}")  # fmt: skip
 
     def replace(self, **changes) -> EnvParams:
         return dataclasses.replace(self, **changes)
 
 
 jax.tree_util.register_static(EnvParams)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
 
 
 def params_for_task(task: str, **overrides) -> EnvParams:

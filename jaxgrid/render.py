@@ -174,6 +174,10 @@ def _one_env(state: EnvState, index) -> EnvState:
     one = jax.tree_util.tree_map(lambda a: np.asarray(a)[index] if batch_shape else np.asarray(a), state)
     if np.asarray(one.grid).shape != (GRID_SIZE, GRID_SIZE, 3):
         raise ValueError(f"index={index!r} does not select a single env of batch shape {batch_shape}")
+    if not 0 <= int(one.agent_dir) <= 3:
+        raise ValueError(f"cannot draw agent_dir {int(one.agent_dir)}: a direction is 0-3 (right, down, left, up)")
+    if not all(0 <= int(v) < GRID_SIZE for v in one.agent_pos):
+        raise ValueError(f"cannot draw agent_pos {tuple(int(v) for v in one.agent_pos)}: outside the {GRID_SIZE}x{GRID_SIZE} grid")
     return one
 
 

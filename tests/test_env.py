@@ -227,6 +227,60 @@ def test_invalid_params_raise_clear_errors(kwargs, message):
         jaxgrid.EnvParams(**kwargs)
 
 
+@pytest.mark.parametrize(
+    "kwargs, error, message",
+    [
+        (dict(see_through_walls="no"), TypeError, "see_through_walls must be a bool"),
+        (dict(key_used_up=None), TypeError, "key_used_up must be a bool"),
+        (dict(hierarchical=2), TypeError, "hierarchical must be a bool"),
+        (dict(decoy_doors=1), TypeError, "decoy_doors must be a bool"),
+        (dict(max_steps=True), TypeError, "max_steps must be an integer"),
+        (dict(max_steps=121.0), TypeError, "max_steps must be an integer"),
+        (dict(max_steps=10**9), ValueError, r"max_steps must be in \[1, 100,000\]"),
+        (dict(room_counts=[2, 3]), TypeError, "room_counts must be a tuple"),
+        (dict(room_counts=(True,)), ValueError, "room_counts"),
+        (dict(subtasks="toggle"), TypeError, "subtasks must be a tuple"),
+        (dict(p_open="0.5"), TypeError, "p_open must be a number"),
+        (dict(p_locked=float("nan")), ValueError, "p_locked"),
+    ],
+)
+def test_params_fields_are_type_checked(kwargs, error, message):
+    with pytest.raises(error, match=message):
+        jaxgrid.EnvParams(**kwargs)
+    assert jaxgrid.EnvParams(max_steps=jaxgrid.params.MAX_STEPS_LIMIT, hierarchical=np.bool_(True)).max_steps == 100_000
+
+
+ONE_ROOM = dict(n_rooms=1, objects=[("goal", (2, 2))], agent=((5, 5), 0), mission="go to goal")
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(agent=((5, 5), 5)), "agent direction must be an integer 0-3"),
+        (dict(agent=((5, 5), -1)), "agent direction must be an integer 0-3"),
+        (dict(agent=((5, 5), 1.0)), "agent direction must be an integer 0-3"),
+        (dict(agent=((11, 3), 0)), "agent: cell"),
+        (dict(objects=[("red lava", (2, 2))]), "cannot build object 'red lava'"),
+        (dict(objects=[("grey agent", (2, 2))]), "cannot build object 'grey agent'"),
+        (dict(objects=[("red door", (2, 2))]), "cannot build object 'red door'"),
+        (dict(objects=[("red ball", (-1, 2))]), "'red ball': cell"),
+        (dict(objects=[("red ball", (2, 2), "key")]), "only a box holds"),
+        (dict(objects=[("red box", (2, 2), "lava")]), "only a box holds"),
+        (dict(carrying="red door"), "cannot build carried object 'red door'"),
+        (dict(carrying="goal"), "cannot build carried object 'goal'"),
+        (dict(decoys=[("red", (10, 3))]), r"red decoy door at \(10, 3\): not inside a room"),
+        (dict(decoys=[("red", (2, 2))]), r"red decoy door at \(2, 2\): the cell holds an object"),
+        (dict(decoys=[("pink", (3, 3))]), "decoy door: unknown colour 'pink'"),
+        (dict(objects=[(f"{c} {t}", (1 + i % 9, 1 + i // 9)) for i, (c, t) in
+                       enumerate((c, t) for c in ("red", "green", "blue") for t in ("key", "ball", "box", "key", "ball"))]),
+         "15 listed objects"),  # fmt: skip
+    ],
+)
+def test_build_state_rejects_what_the_world_does_not_have(change, message):
+    with pytest.raises(ValueError, match=message):
+        build_state(**dict(ONE_ROOM, **change))
+
+
 def test_bad_task_mission_and_colour_raise_clear_errors():
     with pytest.raises(ValueError, match="unknown task"):
         jaxgrid.params_for_task("jump")

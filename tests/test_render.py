@@ -204,6 +204,12 @@ def test_bad_tile_size_is_rejected():
         render(hand_state(), tile=4)
 
 
+@pytest.mark.parametrize("direction", [7, -1])
+def test_an_out_of_range_direction_is_a_clear_error(direction):
+    with pytest.raises(ValueError, match=f"cannot draw agent_dir {direction}: a direction is 0-3"):
+        render(hand_state(direction=direction))
+
+
 def test_caption_names_mission_subtask_step_action_reward():
     state = hand_state()
     lines = episode_caption(state, EnvParams(), action=5, reward=0.25, mission="go to goal")
