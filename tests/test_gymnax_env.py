@@ -1,7 +1,10 @@
 """The gymnax-style env (jaxgrid.make, jaxgrid/functional_env.py, jaxgrid/spaces.py): ids, spaces, checked
 actions, and a PureJaxRL-style jitted rollout that equals today's jaxgrid.reset / jaxgrid.step step for step."""
 
+import os
 import re
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -192,3 +195,9 @@ def test_checked_actions_outside_jit():
     assert int(stepped) == 1
     with pytest.raises(TypeError, match="EnvParams"):
         env.step_env(None, state, 2, {"max_steps": 3})
+
+
+def test_jaxgrid_imports_no_gymnasium():
+    """gymnasium is an optional extra: only jaxgrid.gymnasium_env imports it."""
+    code = "import sys, jaxgrid, jaxgrid.functional_env, jaxgrid.registry; assert 'gymnasium' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True, env=dict(os.environ, JAX_PLATFORMS="cpu"))
