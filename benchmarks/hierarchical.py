@@ -14,12 +14,13 @@ end-to-end `complex` executor alone on the mission (the paper's "No Language Mod
 
 Planners: `free`, `grammar`, `verified` (the embedded SmolLM2 GGUF through planner/llama.py;
 `--model PATH` adds the same modes for a user GGUF), `symbolic` (the exact shortest plan).
-Executors: `all`, `distilled`, `plan_tuned`, `complex` (checkpoints; `NAME=PATH` overrides the
-default checkpoints/NAME; a missing checkpoint skips its rows with a note), `oracle` (the BFS
-expert of train/oracle.py on the true state: a perfect executor). `plan_tuned` is ours, beyond
+Executors: `all`, `distilled`, `moe`, `plan_tuned`, `complex` (checkpoints; `NAME=PATH` overrides
+the default checkpoints/NAME; a missing checkpoint skips its rows with a note), `oracle` (the BFS
+expert of train/oracle.py on the true state: a perfect executor). `moe` is the original's
+mixture of experts (train/moe.py: a mission gate over four frozen experts). `plan_tuned` is ours, beyond
 the paper: the distilled executor fine-tuned with PPO on the subtask hand-overs of complex
 missions (train/plan_states.py). The default rows are the paper's table and its ceilings:
-{verified, symbolic} x {all, distilled, plan_tuned, oracle}, and complex end-to-end.
+{verified, symbolic} x {all, distilled, moe, plan_tuned, oracle}, and complex end-to-end.
 
 Output: Table 10 (mean reward x 100 and success rate with 95% intervals, the paper's numbers
 beside), Table 11 (the first 10 episodes), failure attribution per row (invalid plan,
@@ -67,14 +68,15 @@ from train.hierarchy import LoopConfig, run_hierarchical  # noqa: E402
 
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")
-EXECUTORS = ("all", "distilled", "plan_tuned", "complex", "oracle")
-CHECKPOINT_DEFAULTS = {name: f"checkpoints/{name}" for name in ("all", "distilled", "plan_tuned", "complex")}
+EXECUTORS = ("all", "distilled", "moe", "plan_tuned", "complex", "oracle")
+CHECKPOINT_DEFAULTS = {name: f"checkpoints/{name}" for name in ("all", "distilled", "moe", "plan_tuned", "complex")}
 DEFAULT_PLANNERS = "verified,symbolic"
-DEFAULT_EXECUTORS = "all,distilled,plan_tuned,complex,oracle"
+DEFAULT_EXECUTORS = "all,distilled,moe,plan_tuned,complex,oracle"
 TASK = "complex"
 
 # SPEC Part B 8: Table 10 (mean reward x 100; likely 10-episode means); Table 11 is in hierarchical_output.py.
-PAPER_TABLE_10 = {"all": ("PPO", 33), "distilled": ("Distilled PPO", 55), "complex": ("No LM", 43)}
+# The MoE is not in the paper's tables: 57 is the original's README (SPEC Part B 5.4).
+PAPER_TABLE_10 = {"all": ("PPO", 33), "distilled": ("Distilled PPO", 55), "moe": ("MoE (README)", 57), "complex": ("No LM", 43)}
 
 
 class UsageError(Exception):
@@ -208,10 +210,11 @@ def load_llm(model: str | None, cfg: BenchConfig):
 
 
 def paper_comparable(row: Row) -> bool:
-    """The paper's rows are an LLM planner + the all / distilled executor, and the end-to-end model."""
+    """The paper's rows are an LLM planner + the all / distilled executor (and the original
+    README's MoE), and the end-to-end model."""
     if row.planner is None:
         return row.executor == "complex"
-    return row.planner.mode in LLM_MODES and row.executor in ("all", "distilled")
+    return row.planner.mode in LLM_MODES and row.executor in ("all", "distilled", "moe")
 
 
 def row_record(row: Row, logs, timing, meta: dict, cfg: BenchConfig) -> dict:

@@ -47,6 +47,7 @@ MODELS = {
     "all": ("All", "all", dict(goto_goal=75, goto_object=65, pickup=59, toggle=58, all=65)),
     "distilled_scratch": ("Distilled (random init)", "all", dict(goto_goal=86, goto_object=64, pickup=47, toggle=37, all=56)),
     "distilled": ("Distilled (from All)", "all", dict(all=67)),
+    "moe": ("Mixture of experts (gate + 4 frozen experts)", "all", dict(all=72)),  # the original's README (SPEC Part B 5.4)
     "plan_tuned": ("Distilled + PPO on complex hand-overs (ours)", "all", {}),
 }
 RESULTS = ROOT / "docs" / "RESULTS.md"

@@ -42,34 +42,35 @@ def stack_trees(trees):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def load_teachers(paths: dict[str, str]) -> Teachers:
-    """Read the teacher checkpoints named by CLI name (`DEFAULT_TEACHERS` keys).
+def load_teachers(paths: dict[str, str], role: str = "teacher") -> Teachers:
+    """Read the teacher checkpoints named by CLI name (`DEFAULT_TEACHERS` keys); `role` names
+    them in errors (the MoE's frozen experts load the same way).
 
     Every path is resolved before anything is loaded or compiled, so a missing teacher
     fails at once with a `CheckpointError` naming it and its path."""
     unknown = sorted(set(paths) - set(DEFAULT_TEACHERS))
     if unknown:
-        raise ValueError(f"unknown teacher {', '.join(unknown)}; expected names from {', '.join(DEFAULT_TEACHERS)}")
+        raise ValueError(f"unknown {role} {', '.join(unknown)}; expected names from {', '.join(DEFAULT_TEACHERS)}")
     missing = sorted(set(DEFAULT_TEACHERS) - set(paths))
     if missing:
-        raise ValueError(f"no checkpoint given for teacher {', '.join(missing)}")
+        raise ValueError(f"no checkpoint given for {role} {', '.join(missing)}")
     for name in KIND_NAMES:
         try:
             ckpt.resolve(paths[name])
         except ckpt.CheckpointError as e:
-            raise ckpt.CheckpointError(f"teacher {name}: {e}") from None
+            raise ckpt.CheckpointError(f"{role} {name}: {e}") from None
     models, params, resolved = [], [], []
     for name in KIND_NAMES:
         try:
             model, p, restored = load_model(paths[name])
         except ckpt.CheckpointError as e:
-            raise ckpt.CheckpointError(f"teacher {name}: {e}") from None
+            raise ckpt.CheckpointError(f"{role} {name}: {e}") from None
         models.append(model)
         params.append(p)
         resolved.append(str(restored.path))
     networks = {m.config for m in models}
     if len(networks) > 1:
-        raise ckpt.CheckpointError(f"the teachers' network configs differ ({', '.join(resolved)}); they must share one")
+        raise ckpt.CheckpointError(f"the {role}s' network configs differ ({', '.join(resolved)}); they must share one")
     return Teachers(network=models[0].config, params=stack_trees(params), paths=tuple(resolved))
 
 

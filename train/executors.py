@@ -64,6 +64,9 @@ def random_policy(policy_params, state, obs, key):
 def load_model(path) -> tuple[ActorCritic, dict, ckpt.Checkpoint]:
     """The network and parameters of a checkpoint (built from the config stored with it)."""
     peek = ckpt.load(path)
+    if "moe" in peek.config:
+        raise ckpt.CheckpointError(f"{peek.path} is a mixture-of-experts checkpoint (train/moe.py): a gate over "
+                                   "four experts, not one network; load it as an executor (load_executor)")
     try:
         config = NetworkConfig.from_dict(peek.config["network"])
     except (TypeError, ValueError) as e:
@@ -75,8 +78,14 @@ def load_model(path) -> tuple[ActorCritic, dict, ckpt.Checkpoint]:
 
 def load_executor(name: str, path) -> tuple[Executor, dict]:
     """The greedy executor of a checkpoint and its metadata (checkpoint path, trained env steps
-    and task). Raises `train.checkpoint.CheckpointError` when the checkpoint cannot be read."""
-    model, params, restored = load_model(path)
+    and task); a mixture-of-experts checkpoint (train/moe.py) gives its routed executor. Raises
+    `train.checkpoint.CheckpointError` when the checkpoint cannot be read."""
+    peek = ckpt.load(path)
+    if "moe" in peek.config:
+        from train.moe import load_moe_executor  # lazy: train/moe.py imports this module
+
+        return load_moe_executor(name, peek)
+    model, params, restored = load_model(peek.path)
     table = jax.jit(lambda p: model.apply({"params": p}, method=ActorCritic.mission_table))(params)
     meta = dict(checkpoint=str(restored.path), trained_env_steps=restored.meta.get("env_steps"),
                 trained_task=restored.config.get("ppo", {}).get("task"))  # fmt: skip
