@@ -2,6 +2,7 @@
 
     python benchmarks/table8.py                      # print the table (1000 episodes a cell)
     python benchmarks/table8.py --write-docs         # ... and write it into docs/RESULTS.md and checkpoints/README.md
+    python benchmarks/table8.py --models moe --update    # re-run some models, keep the other published cells
     python benchmarks/table8.py --episodes 200 --json out/table8.json
 
 Each cell is `train/evaluate.py`'s greedy evaluation of one checkpoint on one task's fixed
@@ -52,6 +53,7 @@ MODELS = {
 }
 RESULTS = ROOT / "docs" / "RESULTS.md"
 RESULTS_MARKERS = ("<!-- table8:start -->", "<!-- table8:end -->")
+RECORDS = ROOT / "docs" / "data" / "table8.json"  # every published cell, so --update re-runs only some models
 CKPT_MARKERS = ("<!-- checkpoints:start -->", "<!-- checkpoints:end -->")
 
 
@@ -71,10 +73,17 @@ def evaluate_cell(policy: str, task: str, episodes: int, checkpoint=None) -> dic
     )  # fmt: skip
 
 
-def run(names: list[str], episodes: int, log=print) -> tuple[list[dict], list[str]]:
-    """One record per (model, task) cell, the oracle first; and the names that were skipped."""
+def merge_records(kept: list[dict], new: list[dict]) -> list[dict]:
+    """`kept` cells with `new` ones added: the oracle first, then models in `MODELS` order (complex last)."""
+    order = ["oracle", *MODELS, "complex"]
+    merged = kept + new
+    return sorted(merged, key=lambda r: order.index(r["model"]) if r["model"] in order else len(order))
+
+
+def run(names: list[str], episodes: int, log=print, oracle: bool = True) -> tuple[list[dict], list[str]]:
+    """One record per (model, task) cell, the oracle first (unless `oracle=False`); and the names that were skipped."""
     records, skipped = [], []
-    for task in COLUMNS + ("complex",):
+    for task in COLUMNS + ("complex",) if oracle else ():
         t0 = time.perf_counter()
         records.append(dict(model="oracle", label="Oracle (BFS, ceiling)", **evaluate_cell("oracle", task, episodes)))
         log(f"oracle on {task}: {records[-1]['mean_reward_x100']:.1f} ({time.perf_counter() - t0:.0f} s)")
@@ -158,15 +167,27 @@ def main(argv=None) -> int:
     p.add_argument("--models", default=",".join(list(MODELS) + ["complex"]), help="comma list of checkpoints/ names")
     p.add_argument("--json", default=None, metavar="PATH", help="write one record per (model, task) cell")
     p.add_argument("--write-docs", "--write-readme", dest="write_docs", action="store_true",
-                   help="replace the tables in docs/RESULTS.md and checkpoints/README.md (--write-readme: the old name)")
+                   help="replace the tables in docs/RESULTS.md and checkpoints/README.md and their records in "
+                        "docs/data/table8.json (--write-readme: the old name)")
+    p.add_argument("--update", action="store_true",
+                   help="with --write-docs implied: re-run only --models and keep every other published cell "
+                        "(oracle included) from docs/data/table8.json")
     args = p.parse_args(argv)
+    args.write_docs = args.write_docs or args.update
     names = [n for n in args.models.split(",") if n]
     unknown = [n for n in names if n not in MODELS and n != "complex"]
     if unknown:
         p.error(f"unknown model(s) {', '.join(unknown)}; choose from {', '.join(list(MODELS) + ['complex'])}")
     if args.write_docs and args.episodes != 1000:
         p.error("--write-docs publishes 1000-episode numbers only")
-    records, skipped = run(names, args.episodes, log=lambda s: print(s, file=sys.stderr))
+    kept = []
+    if args.update:
+        if not RECORDS.exists():
+            p.error(f"--update needs {RECORDS.relative_to(ROOT)} from a full --write-docs run")
+        kept = [r for r in json.loads(RECORDS.read_text()) if r["model"] not in names]
+    records, skipped = run(names, args.episodes, log=lambda s: print(s, file=sys.stderr),
+                           oracle=not any(r["model"] == "oracle" for r in kept))  # fmt: skip
+    records = merge_records(kept, records)
     table = table8_markdown(records, args.episodes)
     print(table)
     if skipped:
@@ -177,7 +198,9 @@ def main(argv=None) -> int:
     if args.write_docs:
         replace_between(RESULTS, RESULTS_MARKERS, table)
         replace_between(CHECKPOINTS / "README.md", CKPT_MARKERS, checkpoints_markdown(records, args.episodes))
-        print("wrote docs/RESULTS.md and checkpoints/README.md")
+        RECORDS.parent.mkdir(parents=True, exist_ok=True)
+        RECORDS.write_text(json.dumps(records, indent=1) + "\n")
+        print("wrote docs/RESULTS.md, checkpoints/README.md and docs/data/table8.json")
     return 0
 
 
