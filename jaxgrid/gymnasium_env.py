@@ -22,13 +22,15 @@ from typing import Any
 
 import gymnasium as gym
 import jax
+import jax.numpy as jnp
 import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
 from jaxgrid import spaces
-from jaxgrid.constants import NUM_ACTIONS
+from jaxgrid.constants import NUM_ACTIONS, VIEW_SIZE
 from jaxgrid.functional_env import check_action, reset_obs_first, step_auto_reset, step_transition
+from jaxgrid.missions import MISSION_LENGTH
 from jaxgrid.registry import make, registered_environments
 from jaxgrid.render import render
 from jaxgrid.state import EnvState, Observation
@@ -48,12 +50,45 @@ def gymnasium_space(space):
     raise TypeError(f"no Gymnasium space for {type(space).__name__}")
 
 
-def _numpy_obs(obs: Observation) -> dict[str, np.ndarray]:
-    """A fresh NumPy dict (never a view of an earlier one); Discrete fields as int64 (one env: np.int64
-    scalars), as Gymnasium wants."""
-    image, direction, mission, mission_id = jax.device_get((obs.image, obs.direction, obs.mission, obs.mission_id))
-    return {"image": np.array(image), "direction": np.asarray(direction).astype(np.int64)[()],
-            "mission": np.array(mission), "mission_id": np.asarray(mission_id).astype(np.int64)[()]}
+# --- one host transfer per call ---------------------------------------------------------------
+# Everything a step hands to the host is packed, on the device, into one int32 row per env (floats
+# bit-cast): one transfer of one array costs a fraction of one per field, the largest part of a step's
+# time outside the jitted call (docs/PERFORMANCE.md, "The Gymnasium adapter's step").
+
+IMAGE_SIZE = VIEW_SIZE * VIEW_SIZE * 3
+OBS_COLUMNS = IMAGE_SIZE + 1 + MISSION_LENGTH + 1  # image, direction, mission tokens, mission id
+
+
+def _obs_columns(obs: Observation) -> jax.Array:
+    lead = obs.direction.shape
+    return jnp.concatenate([obs.image.reshape(lead + (IMAGE_SIZE,)).astype(jnp.int32), obs.direction[..., None],
+                            obs.mission, obs.mission_id[..., None]], axis=-1)
+
+
+def _step_columns(obs: Observation, reward, info) -> jax.Array:
+    """(..., OBS_COLUMNS + 2 + len(INFO_KEYS) + 1): obs, terminated, truncated, the info flags, reward."""
+    flags = [info[k] for k in ("terminated", "truncated", *INFO_KEYS)]
+    reward_bits = jax.lax.bitcast_convert_type(reward.astype(jnp.float32), jnp.int32)
+    return jnp.concatenate([_obs_columns(obs), jnp.stack([*flags, reward_bits], axis=-1).astype(jnp.int32)], axis=-1)
+
+
+def _obs_from_columns(columns: np.ndarray) -> dict[str, np.ndarray]:
+    """A fresh NumPy obs dict from `_obs_columns`' layout; Discrete fields as int64 (one env: np.int64 scalars),
+    as Gymnasium wants."""
+    lead = columns.shape[:-1]
+    image, rest = columns[..., :IMAGE_SIZE], columns[..., IMAGE_SIZE:]
+    return {"image": image.astype(np.uint8).reshape(lead + (VIEW_SIZE, VIEW_SIZE, 3)),
+            "direction": rest[..., 0].astype(np.int64)[()],
+            "mission": rest[..., 1:1 + MISSION_LENGTH].copy(),
+            "mission_id": rest[..., 1 + MISSION_LENGTH].astype(np.int64)[()]}
+
+
+def _step_from_columns(columns: np.ndarray):
+    """(obs dict, reward float32, terminated, truncated, {info flag: bool array}) from `_step_columns`' layout."""
+    flags = columns[..., OBS_COLUMNS:-1].astype(bool)
+    reward = columns[..., -1:].view(np.float32)[..., 0].copy()
+    return (_obs_from_columns(columns[..., :OBS_COLUMNS]), reward, flags[..., 0], flags[..., 1],
+            {k: flags[..., 2 + i] for i, k in enumerate(INFO_KEYS)})
 
 
 def _seed_key(seed: int | None, np_random: np.random.Generator) -> jax.Array:
@@ -89,17 +124,16 @@ class GymnasiumEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None or self._key is None:
             self._key = _seed_key(seed, self.np_random)
-        self._key, obs, self._state = _reset_one(self._key, self.params)
-        return _numpy_obs(obs), {}
+        self._key, self._state, columns = _reset_one(self._key, self.params)
+        return _obs_from_columns(np.asarray(columns)), {}
 
     def step(self, action):
         if self._state is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         check_action(action)
-        obs, self._state, reward, terminated, truncated, extra = _step_one(self._state, int(action), self.params)
-        obs, reward, terminated, truncated, extra = jax.device_get((obs, reward, terminated, truncated, extra))
-        return (_numpy_obs(obs), float(reward), bool(terminated), bool(truncated),
-                {k: bool(v) for k, v in extra.items()})
+        self._state, columns = _step_one(self._state, int(action), self.params)
+        obs, reward, terminated, truncated, extra = _step_from_columns(np.asarray(columns))
+        return obs, float(reward), bool(terminated), bool(truncated), {k: bool(v) for k, v in extra.items()}
 
     def render(self):
         if self.render_mode != "rgb_array" or self._state is None:
@@ -107,34 +141,30 @@ class GymnasiumEnv(gym.Env):
         return render(jax.device_get(self._state), self.params)
 
 
-# The key splits happen inside the jitted calls: a split outside would be one more dispatch per step.
+# The jitted calls: each returns the next key (split inside: a split outside would be one more dispatch),
+# the device state, and the host's columns.
 
 
 @partial(jax.jit, static_argnames="params")
 def _reset_one(key, params):
     key, sub = jax.random.split(key)
-    return key, *reset_obs_first(sub, params)
+    obs, state = reset_obs_first(sub, params)
+    return key, state, _obs_columns(obs)
 
 
 @partial(jax.jit, static_argnames="params")
 def _step_one(state, action, params):
     obs, state, reward, _, info = step_transition(None, state, action, params)
-    return obs, state, reward, info["terminated"], info["truncated"], {k: info[k] for k in INFO_KEYS}
-
-
-@partial(jax.jit, static_argnames=("params", "num_envs"))
-def _reset_batch(key, params, num_envs):
-    key, sub = jax.random.split(key)
-    return key, *jax.vmap(reset_obs_first, in_axes=(0, None))(jax.random.split(sub, num_envs), params)
+    return state, _step_columns(obs, reward, info)
 
 
 @partial(jax.jit, static_argnames="params")
 def _step_batch(key, state, actions, params):
+    """The step's columns, then the final obs' (the finished episodes' last obs; elsewhere the same obs)."""
     key, sub = jax.random.split(key)
     keys = jax.random.split(sub, actions.shape[0])
     obs, state, reward, _, info = jax.vmap(step_auto_reset, in_axes=(0, 0, 0, None))(keys, state, actions, params)
-    host = (obs, reward, info["terminated"], info["truncated"], {k: info[k] for k in INFO_KEYS}, info["final_obs"])
-    return key, state, host
+    return key, state, jnp.concatenate([_step_columns(obs, reward, info), _obs_columns(info["final_obs"])], axis=-1)
 
 
 class GymnasiumVectorEnv(gym.vector.VectorEnv):
@@ -172,22 +202,30 @@ class GymnasiumVectorEnv(gym.vector.VectorEnv):
         super().reset(seed=seed)
         if seed is not None or self._key is None:
             self._key = _seed_key(seed, self.np_random)
-        self._key, obs, self._state = _reset_batch(self._key, self.params, self.num_envs)
-        return _numpy_obs(obs), {}
+        # the single env's compiled reset, once per env: a vmapped one would be another compile of the
+        # layout generator (seconds) for each num_envs, and a vector env resets all its envs only here
+        states, columns = [], []
+        for _ in range(self.num_envs):
+            self._key, state, row = _reset_one(self._key, self.params)
+            states.append(state)
+            columns.append(row)
+        self._state = jax.tree.map(lambda *leaves: jnp.stack(leaves), *states)
+        return _obs_from_columns(np.stack(jax.device_get(columns))), {}
 
     def step(self, actions):
         if self._state is None:
             raise gym.error.ResetNeeded("call reset() before step()")
         actions = self._checked(actions)
-        self._key, self._state, host = _step_batch(self._key, self._state, actions, self.params)
-        obs, reward, terminated, truncated, extra, final_obs = jax.device_get(host)  # one transfer
+        self._key, self._state, columns = _step_batch(self._key, self._state, actions, self.params)
+        columns = np.asarray(columns)
+        obs, reward, terminated, truncated, extra = _step_from_columns(columns[:, :-OBS_COLUMNS])
         everywhere = np.ones(self.num_envs, bool)
         infos: dict[str, Any] = {}
         for k, v in extra.items():
             infos[k], infos[f"_{k}"] = np.asarray(v), everywhere.copy()
         ended = np.asarray(terminated | truncated)
         if ended.any():
-            final = _numpy_obs(final_obs)
+            final = _obs_from_columns(columns[:, -OBS_COLUMNS:])
             per_env = np.full(self.num_envs, None, dtype=object)
             for i in np.flatnonzero(ended):
                 per_env[i] = {name: value[i].copy() for name, value in final.items()}
@@ -196,7 +234,7 @@ class GymnasiumVectorEnv(gym.vector.VectorEnv):
             for k, v in extra.items():
                 infos["final_info"][k], infos["final_info"][f"_{k}"] = np.asarray(v).copy(), ended.copy()
             infos["_final_info"] = ended.copy()
-        return _numpy_obs(obs), np.asarray(reward), np.asarray(terminated), np.asarray(truncated), infos
+        return obs, reward, terminated, truncated, infos
 
     def _checked(self, actions) -> np.ndarray:
         """(num_envs,) int32 actions, or a TypeError / ValueError saying what is wrong."""

@@ -14,6 +14,7 @@ import jaxgrid.gymnasium_env  # noqa: E402, F401  (registers the ids)
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 FAST_ID = "JaxGrid-GoToGoal-R1-v0"  # the cheapest world to compile; the tests below share its programs
+SHORT = {"max_steps": 10}  # episodes that also truncate (the single and vector env tests share this world's reset)
 REF_STEP = jax.jit(jaxgrid.step, static_argnums=3)
 REF_VEC_STEP = jax.jit(jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None)), static_argnums=3)
 
@@ -53,11 +54,11 @@ def test_check_env(env_id):
 
 
 def test_single_env_steps_as_jaxgrid_step():
-    env = gym.make(FAST_ID).unwrapped
+    env = gym.make(FAST_ID, **SHORT).unwrapped
     obs, info = env.reset(seed=3)
     assert info == {} and obs in env.observation_space
     _obs_equal(obs, jaxgrid.observe(env.state), "reset")
-    rng, episodes = np.random.default_rng(0), 0
+    rng, episodes, truncations = np.random.default_rng(0), 0, 0
     for t in range(60):
         action = int(rng.integers(7))
         before = env.state
@@ -68,8 +69,9 @@ def test_single_env_steps_as_jaxgrid_step():
         assert info == {k: bool(v) for k, v in ref_info.items()} and type(reward) is float
         if terminated or truncated:
             episodes += 1
+            truncations += truncated and not terminated
             env.reset()
-    assert episodes > 1
+    assert episodes > 1 and truncations
     first, _ = env.reset(seed=11)
     env.reset()
     again, _ = env.reset(seed=11)
@@ -82,7 +84,7 @@ def test_single_env_steps_as_jaxgrid_step():
 
 def test_vector_env_auto_resets_in_the_same_step():
     n = 4
-    envs = gym.make_vec(FAST_ID, num_envs=n, render_mode="rgb_array", max_steps=10)  # short: episodes truncate
+    envs = gym.make_vec(FAST_ID, num_envs=n, render_mode="rgb_array", **SHORT)
     assert isinstance(envs, jaxgrid.gymnasium_env.GymnasiumVectorEnv) and envs.metadata["autoreset_mode"].value == "SameStep"
     assert envs.single_observation_space == gym.make(FAST_ID).observation_space
     obs, _ = envs.reset(seed=0)

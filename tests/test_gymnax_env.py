@@ -92,7 +92,9 @@ def rollout():
         _, trajectory = jax.lax.scan(one_step, (obs, state), jax.random.split(key_steps, N_STEPS))
         return reset_keys, obs, state, trajectory
 
-    return env, params, run(jax.random.key(7))
+    reset_keys, obs, state, (step_keys, *steps) = run(jax.random.key(7))
+    obs, state, steps = jax.device_get((obs, state, steps))  # NumPy: the replay below slices it thousands of times
+    return env, params, (reset_keys, obs, state, (step_keys, *steps))
 
 
 def _tree_equal(a, b, where: str):
