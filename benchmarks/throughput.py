@@ -20,8 +20,9 @@ dict is one table row (see `record`). This file is the CLI, the ratios and the t
 PPO training (suites `ppo` and `sb3`, their own table): ours is train/ppo.py's update, timed
 phase by phase (rollout, learning epochs, pool refresh; `measure_ppo` with train/ppo_timing.py); the baseline is SB3's
 `PPO.learn` with a torch copy of the executor network on the real minigrid (`measure_sb3`;
-needs the `sb3` extra, else its rows are skipped with a note). Both use SPEC B4's
-hyperparameters and 4 epochs; the ratio is env-steps/s over the first SB3 row's. On one
+needs the `sb3` extra, else its rows are skipped with a note), and the same SB3 pipeline on our
+task through jaxgrid's Gymnasium adapter. Both use SPEC B4's hyperparameters and 4 epochs; the
+table's ratio is env-steps/s over the first SB3 row's, the summary line ours over each SB3 row's. On one
 device by default; XLA_FLAGS=--xla_force_host_platform_device_count=2 runs ours sharded over
 two, as train/ppo.py is run on 2 cores.
 """
@@ -115,10 +116,14 @@ def training_summary(rows: list[dict]) -> str | None:
     baselines = [r for r in rows if r["suite"] == "sb3" and r["steps_per_s"]]
     if ours is None or not baselines:
         return None
-    parts = [f"{ours['steps_per_s'] / r['steps_per_s']:.1f}x SB3 with the {sb3.SB3_GRU.get(r.get('gru'), '?')}"
-             for r in baselines]
+    parts = [f"{ours['steps_per_s'] / r['steps_per_s']:.1f}x SB3 with the {sb3.SB3_GRU.get(r.get('gru'), '?')} "
+             f"on {_sb3_env_label(r.get('sb3_env', sb3.SB3_ENV))}" for r in baselines]
     return (f"PPO training env-steps/s, ours ({ours['n_envs']} envs x {ours['scan_steps']} steps) / SB3 "
             f"({baselines[0]['n_envs']} envs x {baselines[0]['scan_steps']} steps): " + "; ".join(parts))
+
+
+def _sb3_env_label(env_id: str) -> str:
+    return f"{env_id} (through jaxgrid's Gymnasium adapter)" if env_id.startswith("JaxGrid-") else env_id
 
 
 def _version(module: str) -> str:

@@ -114,3 +114,28 @@ def test_ppo_suite_rows_name_their_task(monkeypatch):
     rows = training.ppo_suite(cfg)
     assert [(r["task"], r["n_envs"], r["status"]) for r in rows] == [("all", 8, "ok"), ("goto_goal", 8, "ok")]
     assert rows[1]["env"].startswith("ours: jax PPO, task goto_goal")
+
+
+def test_sb3_suite_has_a_row_on_our_task_and_the_summary_names_each_env(monkeypatch):
+    def fake_measure(n_envs, n_steps, updates, repeats, *, gru, env_id, **kwargs):
+        return dict(steps_per_s=100.0 if env_id == sb3.SB3_ENV else 400.0, scan_steps=n_steps, gru=gru, sb3_env=env_id)
+
+    monkeypatch.setattr(sb3, "measure_sb3", fake_measure)
+    rows = sb3.sb3_suite(dataclasses.replace(base.SMOKE, ppo_task="all"))
+    assert [r["sb3_env"] for r in rows] == [sb3.SB3_ENV, "JaxGrid-All-v0"]
+    assert rows[1]["env"] == "SB3 PPO, torch, GRU per distinct mission (JaxGrid-All-v0)"
+    assert rows[1]["view"] == sb3.SB3_JAXGRID_VIEW and all(len(r["env"]) <= 62 for r in rows)  # the table's column
+    ours = base.record("ppo", "ours", training.PPO_VIEW, 8, steps_per_s=2000.0, scan_steps=4)
+    summary = throughput.training_summary(throughput.add_ratios([ours, *rows]))
+    assert "20.0x SB3 with the GRU per distinct mission on MiniGrid-KeyCorridorS4R3-v0" in summary
+    assert "5.0x SB3 with the GRU per distinct mission on JaxGrid-All-v0 (through jaxgrid's Gymnasium adapter)" in summary
+    off = sb3.sb3_suite(dataclasses.replace(base.SMOKE, sb3_on_jaxgrid=False))
+    assert [r["sb3_env"] for r in off] == [sb3.SB3_ENV]
+
+
+def test_sb3_measures_our_task_through_the_adapter():
+    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("gymnasium")
+    result = sb3.measure_sb3(2, 16, 1, 1, env_id="JaxGrid-GoToGoal-R1-v0")
+    assert result["steps_per_s"] > 0 and result["samples_per_update"] == 32 and result["sb3_env"] == "JaxGrid-GoToGoal-R1-v0"
+    assert result["rollout_s"] > 0 and result["learn_s"] > 0

@@ -54,6 +54,7 @@ class BenchConfig:
     sb3_updates: int = 1
     sb3_repeats: int = 3
     sb3_variants: tuple[str, ...] = ("distinct", "per-sample")  # how the torch network runs the mission GRU
+    sb3_on_jaxgrid: bool = True  # one more row: the first variant on ppo_task through jaxgrid's Gymnasium adapter
     # torch intra-op threads; None = torch's default (one per core). One, as OpenMP's spinning threads
     # slow small batches on a shared machine (docs/PERFORMANCE.md, "Benchmark settings and why")
     sb3_torch_threads: int | None = 1
