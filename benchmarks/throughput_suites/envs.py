@@ -8,6 +8,7 @@ untimed, then timed R times; the record holds the median.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import statistics
 import time
@@ -94,7 +95,12 @@ JAXGRID_MODES = {
     # breakdown modes (the jaxgrid-breakdown suite): remove parts to see what the step costs
     "step": "jaxgrid step, no auto-reset",
     "dynamics": "jaxgrid step, obs unused (dynamics)",
+    # the gymnax-style env (jaxgrid.make): a fresh layout per episode, generated only where one ended,
+    # against gymnax's way of generating one for every env on every step and selecting it where done
+    "gymnax": "jaxgrid.make(id) env.step",
+    "gymnax_select": "step + reset selected where done",
 }
+GYMNAX_ENVS = 256  # the gymnax rows' batch: the select variant generates this many layouts per step
 
 
 def measure_jaxgrid(n_envs: int, scan_steps: int, repeats: int, *, see_through_walls: bool = True,
@@ -102,7 +108,9 @@ def measure_jaxgrid(n_envs: int, scan_steps: int, repeats: int, *, see_through_w
     """jaxgrid with random actions. mode "auto_reset": `vec_auto_reset_step` from a layout pool
     made before timing (one key per batch per step, as the training loop uses it);
     "train": the 4-frame training env `vec_train_step`; "step": plain `step`, no
-    reset; "dynamics": `step` with the observation left unused, so XLA drops it."""
+    reset; "dynamics": `step` with the observation left unused, so XLA drops it; "gymnax": the
+    gymnax-style `env.step` of jaxgrid/functional_env.py (a fresh layout where an episode ends);
+    "gymnax_select": the same episodes the way gymnax auto-resets (a layout for every env, every step)."""
     import jaxgrid
     from jaxgrid import wrappers as W
 
@@ -124,6 +132,23 @@ def measure_jaxgrid(n_envs: int, scan_steps: int, repeats: int, *, see_through_w
         def step_batch(key, carry, actions, pool):
             state, obs, reward, terminated, truncated, _ = W.vec_auto_reset_step(key, carry[0], actions, params, pool)
             return (state, obs), reward, terminated | truncated
+    elif mode in ("gymnax", "gymnax_select"):
+        from jaxgrid.functional_env import step_auto_reset
+
+        carry = jax.vmap(W.reset_from_pool, in_axes=(0, None))(reset_keys, pool)  # first layouts: any will do
+
+        def step_batch(key, carry, actions, pool):
+            keys = jax.random.split(key, n_envs)
+            if mode == "gymnax":
+                obs, state, reward, done, _ = jax.vmap(step_auto_reset, in_axes=(0, 0, 0, None))(
+                    keys, carry[0], actions, params)
+                return (state, obs), reward, done
+            state, obs, reward, terminated, truncated, _ = jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None))(
+                None, carry[0], actions, params)
+            done = terminated | truncated
+            fresh = jax.vmap(jaxgrid.reset, in_axes=(0, None))(keys, params)
+            pick = lambda new, old: jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), new, old)  # noqa: E731
+            return jax.tree.map(pick, fresh, (state, obs)), reward, done
     else:
         carry = jax.vmap(W.reset_from_pool, in_axes=(0, None))(reset_keys, pool)
         step = jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None))  # its key is unused
@@ -146,10 +171,14 @@ def jaxgrid_suite(cfg: BenchConfig) -> list[dict]:
 @register("jaxgrid-breakdown", default=False)
 def jaxgrid_breakdown_suite(cfg: BenchConfig) -> list[dict]:
     """What a step costs, at the largest batch size: auto-reset vs plain step vs dynamics,
-    and the harness's own floor (scan + random actions, no env)."""
+    and the harness's own floor (scan + random actions, no env); then, at `GYMNAX_ENVS` envs over
+    `cfg.min_scan` steps, the gymnax-style env's fresh-layout auto-reset against gymnax's select."""
     n = max(cfg.batch_sizes)
     variants = [(mode, view, (n,)) for view in JAXGRID_VIEWS for mode in ("auto_reset", "step", "dynamics")]
     rows = _jaxgrid_rows(cfg, variants, suite="jaxgrid-breakdown")
+    gymnax_cfg = dataclasses.replace(cfg, max_scan=cfg.min_scan)
+    rows += _jaxgrid_rows(gymnax_cfg, [(mode, "see-through", (GYMNAX_ENVS,)) for mode in ("gymnax", "gymnax_select")],
+                          suite="jaxgrid-breakdown")
 
     def no_env(key, count, actions, aux):
         return count + actions, jnp.zeros(n), jnp.zeros(n, bool)
