@@ -14,7 +14,7 @@ import pytest
 from train import checkpoint as ckpt
 from train import imitate
 from train.executors import load_model
-from train.oracle import oracle_action
+from train.oracle import optimal_actions, oracle_action
 
 TINY = imitate.ImitateConfig(task="goto_goal", room_counts=(1,), total_steps=24 * 128 * 8, num_envs=128, num_steps=8,
                              num_epochs=16, num_minibatches=2, pool_size=128, pool_refresh=64, oracle_prob=0.5,
@@ -42,6 +42,11 @@ def test_every_step_is_labelled_with_the_oracles_action():
     # the first step's observations are the runner's envs: their labels are the oracle's on those states
     np.testing.assert_array_equal(traj.label[0], jax.vmap(oracle_action)(runner.env.env))
     assert float(stats["oracle_prob"]) == 0.5
+    np.testing.assert_array_equal(traj.allowed, jax.nn.one_hot(traj.label, 7, dtype=bool))  # target "oracle"
+    fns = imitate.make_imitation(TINY.replace(target="shortest"))
+    _, traj, _, _ = jax.jit(fns.rollout)(runner)
+    np.testing.assert_array_equal(traj.allowed[0], jax.vmap(optimal_actions)(runner.env.env))
+    assert traj.allowed[jnp.arange(TINY.num_steps)[:, None], jnp.arange(TINY.num_envs)[None], traj.label].all()
 
 
 @pytest.mark.slow
@@ -50,11 +55,26 @@ def test_loss_is_cross_entropy_to_the_labels():
     runner = fns.init_runner(jax.random.key(1))
     _, traj, returns, _ = jax.jit(fns.rollout)(runner)
     obs = jax.tree.map(lambda x: x[0], traj.obs)
-    total, aux = imitate._loss(fns.setup, runner.params, (obs, traj.label[0], returns[0]))
+    total, aux = imitate._loss(fns.setup, runner.params, (obs, traj.label[0], traj.allowed[0], returns[0]))
     pi, _ = fns.setup.model.apply({"params": runner.params}, obs, fns.setup.mission_table(runner.params))
     expected = -jnp.take_along_axis(jax.nn.log_softmax(pi.logits), traj.label[0][:, None], axis=1).mean()
     np.testing.assert_allclose(total, expected, rtol=1e-5)
     assert 0.0 <= float(aux["agreement"]) <= 1.0
+
+
+def test_shortest_target_is_minus_log_of_the_sets_probability():
+    logits = jnp.array([[2.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.5], [0.0] * 7])
+    allowed = jnp.array([[True, False, True, False, False, False, False], [False] * 6 + [True]])
+    label = jnp.array([2, 6])
+    p = jax.nn.softmax(logits)
+    np.testing.assert_allclose(imitate.imitation_loss(logits, label, allowed, "shortest", 0.0),
+                               -jnp.log(jnp.array([p[0, 0] + p[0, 2], p[1, 6]])), rtol=1e-6)  # fmt: skip
+    # a one-action set is the unsmoothed cross-entropy; the oracle target ignores the set
+    single = jax.nn.one_hot(label, 7, dtype=bool)
+    np.testing.assert_allclose(imitate.imitation_loss(logits, label, single, "shortest", 0.0),
+                               imitate.imitation_loss(logits, label, allowed, "oracle", 0.0), rtol=1e-6)  # fmt: skip
+    with pytest.raises(ValueError, match="target"):
+        TINY.replace(target="best")
 
 
 @pytest.mark.slow

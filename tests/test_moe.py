@@ -62,9 +62,10 @@ def test_moe_action_equals_the_chosen_experts_action(mid_episode):
     got = np.asarray(jax.jit(executor.policy)(executor.params, states, stacked, jax.random.key(0)))
     kinds = MISSION_KIND[np.asarray(stacked.mission_id)]
     assert set(kinds) == set(range(4))  # every expert is exercised
-    for k, path in enumerate(meta["experts"]):
-        model, params, _ = load_model(path)
-        act = jax.jit(lambda p, s, o: model_policy(model.config)((p, model.apply({"params": p}, method=type(model).mission_table)), s, o, None))
+    experts = [load_model(path)[:2] for path in meta["experts"]]
+    model = experts[0][0]  # the experts share one network config (one compile below)
+    act = jax.jit(lambda p, s, o: model_policy(model.config)((p, model.apply({"params": p}, method=type(model).mission_table)), s, o, None))
+    for k, (_, params) in enumerate(experts):
         want = np.asarray(act(params, states, stacked))
         np.testing.assert_array_equal(got[kinds == k], want[kinds == k], err_msg=KIND_NAMES[k])
 

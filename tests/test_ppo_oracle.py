@@ -123,3 +123,47 @@ def test_early_stopped_distances_give_the_fixed_points_action():
             random = jax.random.randint(k_act, a_full.shape, 0, jaxgrid.NUM_ACTIONS)
             action = jnp.where(jax.random.uniform(k_mix, a_full.shape) < 0.3, random, a_full).astype(jnp.int32)
             states = step(None, states, action, params)[0]
+
+
+def test_optimal_actions_hand_built_ties():
+    """A ball straight behind the agent: left and right are equally short, forward is not; facing
+    the ball the one optimal action is done; a closed door ahead on the way: toggle, not forward."""
+    from jaxgrid.constants import DONE, FORWARD, LEFT, RIGHT, TOGGLE
+    from train.oracle import optimal_actions
+
+    behind = one_room("go to red ball", [("red ball", (2, 5)), ("goal", (8, 8))], ((5, 5), 0))
+    facing = one_room("go to red ball", [("red ball", (3, 5)), ("goal", (8, 8))], ((2, 5), 0))
+    door = two_rooms("go to goal", objects=[("goal", (7, 5))], agent=((4, 5), 0))
+    got = {name: set(np.flatnonzero(jax.jit(optimal_actions)(s))) for name, s in (("behind", behind), ("facing", facing), ("door", door))}
+    assert got == {"behind": {LEFT, RIGHT}, "facing": {DONE}, "door": {TOGGLE}}, got
+    assert FORWARD not in got["behind"]
+
+
+@pytest.mark.slow
+def test_optimal_actions_hold_the_oracles_action_and_match_the_fixed_point():
+    """Along walks in the subtask and complex worlds: the oracle's action is always in the set, the
+    set from early-stopped sweeps equals the fixed point's, and every move in it is as short as the
+    oracle's (one step later the oracle's remaining distance, taken from either, is the same)."""
+    import jax.numpy as jnp
+
+    from train.oracle import oracle_action, optimal_actions
+
+    early = jax.jit(jax.vmap(optimal_actions))
+    full = jax.jit(jax.vmap(lambda s: optimal_actions(s, early_stop=False)))
+    act = jax.jit(jax.vmap(oracle_action))
+    step = jax.jit(jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None)))
+    ties = 0
+    for task, seed in (("all", 2), ("complex", 3)):
+        params = jaxgrid.params_for_task(task)
+        states, _ = eval_layouts(params, jax.random.split(jax.random.key(seed), 128))
+        key = jax.random.key(seed)
+        for t in range(30):
+            sets, oracle = np.asarray(early(states)), np.asarray(act(states))
+            np.testing.assert_array_equal(sets, np.asarray(full(states)), err_msg=f"{task} step {t}")
+            assert sets[np.arange(len(oracle)), oracle].all(), f"{task} step {t}"
+            ties += int((sets.sum(-1) > 1).sum())
+            key, k_act, k_mix = jax.random.split(key, 3)
+            random = jax.random.randint(k_act, oracle.shape, 0, jaxgrid.NUM_ACTIONS)
+            action = jnp.where(jax.random.uniform(k_mix, oracle.shape) < 0.3, random, oracle).astype(jnp.int32)
+            states = step(None, states, action, params)[0]
+    assert ties > 0  # the walks do meet ties, so the set is more than the oracle's action

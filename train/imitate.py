@@ -8,9 +8,10 @@
 stack. Every update, the envs are stepped by a mixture of the two (the oracle's action with
 probability `oracle_prob`, decaying linearly to 0 over the first `oracle_decay` of the run,
 else the learner's own, greedy by default: the behaviour that is evaluated), and every visited
-state is labelled with the oracle's action. The learner is then trained on that batch for
-`num_epochs` x `num_minibatches` Adam steps of cross-entropy to the label (smoothed by
-`label_smoothing`), so the data always comes from the learner's current state distribution
+state is labelled with the oracle's action and its set of equally short actions. The learner
+is then trained on that batch for `num_epochs` x `num_minibatches` Adam steps of cross-entropy
+to the label (smoothed by `label_smoothing`), or with `--target shortest` of -log the
+probability of the set, so the data always comes from the learner's current state distribution
 (DAgger's aggregation replaced by always-fresh on-policy batches). The critic regresses the
 batch's GAE returns (`vf_coef`), so a PPO fine-tune starts from a fitted value function.
 Why one-hot labels with smoothing, and what imitation of a full-state teacher cannot give:
@@ -42,7 +43,7 @@ from jaxgrid import wrappers as W
 from train import curves, update_loop
 from train.cli import config_field
 from train.network import ActorCritic
-from train.oracle import oracle_action
+from train.oracle import oracle_decision
 from train.ppo_algorithm import gae, learning_rate, shuffled_indices
 from train.ppo_config import PPOConfig
 from train.ppo_update import PPOFunctions, Runner, UpdateSetup, _record_episodes, keep_final_obs
@@ -55,7 +56,10 @@ class ImitateConfig(PPOConfig):
     oracle_prob: float = config_field(0.5, "probability that the oracle's action is executed at the start")
     oracle_decay: float = config_field(0.3, "share of the run over which that probability decays linearly to 0")
     learner_greedy: bool = config_field(True, "the learner acts by its argmax (else it samples)")
-    label_smoothing: float = config_field(0.02, "label smoothing of the oracle's one-hot action")
+    target: str = config_field("oracle", "what the learner imitates: the oracle's one action (cross-entropy, smoothed) "
+                               "or the set of its equally short actions (-log of their total probability)",
+                               choices=("oracle", "shortest"))  # fmt: skip
+    label_smoothing: float = config_field(0.02, "label smoothing of the oracle's one-hot action (target oracle)")
     vf_coef: float = config_field(0.5, "weight of the critic's regression on the GAE returns")
     num_epochs: int = config_field(16, "epochs over each batch: labels are dear (the oracle), Adam steps cheap",
                              aliases=("--epochs",))  # fmt: skip
@@ -67,6 +71,8 @@ class ImitateConfig(PPOConfig):
         for name in ("oracle_prob", "label_smoothing"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        if self.target not in ("oracle", "shortest"):
+            raise ValueError(f"target must be oracle or shortest, got {self.target!r}")
         if not 0.0 < self.oracle_decay <= 1.0:
             raise ValueError(f"oracle_decay must be in (0, 1], got {self.oracle_decay}")
 
@@ -82,6 +88,7 @@ class Labelled:
 
     obs: W.StackedObservation
     label: jax.Array  # (N,) int32, the oracle's action
+    allowed: jax.Array  # (N, 7) bool, the equally short actions (target "shortest"; else the label one-hot)
     learner_action: jax.Array  # (N,) int32, the learner's own choice (executed or not)
     value: jax.Array
     reward: jax.Array
@@ -103,14 +110,16 @@ def rollout(s: UpdateSetup, runner: Runner):
         key, k_act, k_mix, k_env = jax.random.split(key, 4)
         pi, value = s.model.apply({"params": params}, env.obs, table)
         mine = jnp.argmax(pi.logits, axis=-1) if cfg.learner_greedy else pi.sample(seed=k_act)
-        label = jax.vmap(oracle_action)(env.env)
+        label, allowed = jax.vmap(oracle_decision)(env.env)
+        if cfg.target == "oracle":
+            allowed = jax.nn.one_hot(label, allowed.shape[-1], dtype=bool)
         action = jnp.where(jax.random.uniform(k_mix, (n_envs,)) < beta, label, mine).astype(jnp.int32)
         env_next, _, reward, terminated, truncated, info = vstep(
             jax.random.split(k_env, n_envs), env, action, s.env_params, runner.pool
         )
         boot_obs = keep_final_obs(boot_obs, info["final_obs"], terminated, truncated)
         ep_return, ep_length = ep_return + reward, ep_length + 1
-        rec = Labelled(env.obs, label, mine.astype(jnp.int32), value, reward, terminated, truncated, ep_return, ep_length)
+        rec = Labelled(env.obs, label, allowed, mine.astype(jnp.int32), value, reward, terminated, truncated, ep_return, ep_length)
         ended = terminated | truncated
         return (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot_obs, key), rec
 
@@ -122,26 +131,34 @@ def rollout(s: UpdateSetup, runner: Runner):
     _, returns = gae(traj.reward, traj.value, traj.terminated, traj.truncated, boot_value, last_value,
                      cfg.gamma, cfg.gae_lambda)  # fmt: skip
     runner, stats = _record_episodes(runner.replace(env=env, ep_return=ep_return, ep_length=ep_length, key=key), traj)
-    stats.update(oracle_prob=beta, learner_agreement=(traj.learner_action == traj.label).mean())
+    agrees = jnp.take_along_axis(traj.allowed, traj.learner_action[..., None], axis=-1)[..., 0]
+    stats.update(oracle_prob=beta, learner_agreement=agrees.mean())
     return runner, traj, returns, stats
 
 
+def imitation_loss(logits: jax.Array, label: jax.Array, allowed: jax.Array, target: str, smoothing: float) -> jax.Array:
+    """(B,) the policy loss: cross-entropy to the smoothed one-hot `label` (target "oracle"), or
+    -log of the probability the policy gives the `allowed` set (target "shortest": any of the
+    equally short actions is right, so the oracle's tie-break is not imitated)."""
+    if target == "shortest":
+        return jax.nn.logsumexp(logits, axis=-1) - jax.nn.logsumexp(jnp.where(allowed, logits, -jnp.inf), axis=-1)
+    return optax.softmax_cross_entropy(logits, optax.smooth_labels(jax.nn.one_hot(label, logits.shape[-1]), smoothing))
+
+
 def _loss(s: UpdateSetup, params, mb):
-    obs, label, returns = mb
+    obs, label, allowed, returns = mb
     cfg = s.cfg
     pi, value = s.model.apply({"params": params}, obs, s.mission_table(params))
-    n = pi.logits.shape[-1]
-    target = optax.smooth_labels(jax.nn.one_hot(label, n), cfg.label_smoothing)
-    ce = optax.softmax_cross_entropy(pi.logits, target).mean()
+    ce = imitation_loss(pi.logits, label, allowed, cfg.target, cfg.label_smoothing).mean()
     v_loss = jnp.square(returns - value).mean()
-    agreement = (jnp.argmax(pi.logits, axis=-1) == label).mean()
+    agreement = jnp.take_along_axis(allowed, jnp.argmax(pi.logits, axis=-1)[:, None], axis=-1).mean()
     return ce + cfg.vf_coef * v_loss, dict(ce=ce, v_loss=v_loss, agreement=agreement)
 
 
 def learn(s: UpdateSetup, runner: Runner, traj: Labelled, returns):
     """num_epochs x num_minibatches Adam steps of cross-entropy to the oracle's labels -> (runner, metrics)."""
     cfg = s.cfg
-    batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), (traj.obs, traj.label, returns))
+    batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), (traj.obs, traj.label, traj.allowed, returns))
     batch = jax.tree.map(lambda x: s.constrain(x, P()), batch)  # as PPO's learn: one all-gather per update
 
     def minibatch_step(carry, mb):
@@ -209,7 +226,7 @@ def plot_curve(csv_path: Path, png_path: Path, title: str):
     b.plot(steps, 100 * col["learner_agreement"], label="on its own states (rollout)")
     b.plot(steps, 100 * col["agreement"], label="on the batch (after training)")
     b.set_ylim(0, 100)
-    b.set_title("argmax agreement with the oracle, %")
+    b.set_title("argmax agreement with the oracle (with --target shortest: in its shortest set), %")
     for k in ("ce", "v_loss"):
         c.plot(steps, col[k], label=k)
     c.set_yscale("log")

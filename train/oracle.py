@@ -43,6 +43,7 @@ from jaxgrid.constants import (
     GOAL,
     KEY,
     LEFT,
+    NUM_ACTIONS,
     NUM_COLOURS,
     PICKUP,
     RIGHT,
@@ -201,10 +202,9 @@ def _by_front_cell(front_kind):
     )
 
 
-def oracle_action(state: EnvState, params: EnvParams | None = None, early_stop: bool = True) -> jax.Array:
-    """The expert's action () int32 in `state` (one env; vmap for many). `early_stop=False` runs the
-    distance sweeps to their fixed point (the same action, slower: the reference the tests compare with)."""
-    del params  # the dynamics the oracle plans with are MiniGrid's; no parameter changes them
+def _decision(state: EnvState, early_stop: bool):
+    """The pieces of the expert's choice in `state`: (finished, at_target, the action there,
+    q = step cost + distance after forward / left / right, whether forward must toggle a door)."""
     cost = enter_costs(state)
     ax, ay, ad = state.agent_pos[0], state.agent_pos[1], state.agent_dir
     agent = jnp.zeros(cost.shape, bool).at[ax, ay].set(True)
@@ -218,18 +218,39 @@ def oracle_action(state: EnvState, params: EnvParams | None = None, early_stop: 
         return jnp.stack([cost[fx, fy] + d[ad, fx, fy], 1.0 + d[(ad + 3) % 4, ax, ay], 1.0 + d[(ad + 1) % 4, ax, ay]])
 
     # after i sweeps the smallest value m is exact once m - 1 <= i, and every value still inexact is
-    # then > i + 1 >= m: the argmin (and its tie-break) is that of the fixed point
+    # then > i + 1 >= m: the argmin (and its tie-break), and every value tied with it, are the fixed point's
     exact_enough = (lambda d, i: jnp.min(successor_values(d)) <= i + 1) if early_stop else None
     dist = pose_distances(cost, goals, standable, exact_enough)
     front_kind, front_door = state.grid[fx, fy, 0], state.grid[fx, fy, 2]
-    q = successor_values(dist)
-    best = jnp.argmin(q)  # ties: forward first
     door_in_way = (front_kind == DOOR) & (front_door != DOOR_OPEN)
+    act = jnp.where(final_action == BY_FRONT_CELL, _by_front_cell(front_kind), final_action)
+    return finished, goals[ad, ax, ay], act, successor_values(dist), door_in_way
+
+
+def oracle_action(state: EnvState, params: EnvParams | None = None, early_stop: bool = True) -> jax.Array:
+    """The expert's action () int32 in `state` (one env; vmap for many). `early_stop=False` runs the
+    distance sweeps to their fixed point (the same action, slower: the reference the tests compare with)."""
+    del params  # the dynamics the oracle plans with are MiniGrid's; no parameter changes them
+    return oracle_decision(state, early_stop)[0]
+
+
+def optimal_actions(state: EnvState, early_stop: bool = True) -> jax.Array:
+    """(7,) bool: the actions that start a shortest completion of the subtask in `state`, i.e.
+    `oracle_action` and every move tied with it. At a target or when finished it is the oracle's one action."""
+    return oracle_decision(state, early_stop)[1]
+
+
+def oracle_decision(state: EnvState, early_stop: bool = True) -> tuple[jax.Array, jax.Array]:
+    """(the expert's action () int32, the (7,) bool set of equally short actions) from one search.
+    Ties between moves are broken forward (or toggle, a door in the way), left, right."""
+    finished, at_target, act, q, door_in_way = _decision(state, early_stop)
+    best = jnp.argmin(q)  # ties: forward first
     move = jnp.array([FORWARD, LEFT, RIGHT])[best]
     move = jnp.where((best == 0) & door_in_way, TOGGLE, move)
     move = jnp.where(q[best] >= INF, DONE, move)  # nothing reachable: give up
-    at_target = goals[ad, ax, ay]
-    act = jnp.where(final_action == BY_FRONT_CELL, _by_front_cell(front_kind), final_action)
-    action = jnp.where(finished, DONE, jnp.where(at_target, act, move))
-    return action.astype(jnp.int32)
-
+    action = jnp.where(finished, DONE, jnp.where(at_target, act, move)).astype(jnp.int32)
+    tied = (q <= q[best]) & (q < INF)  # forward, left, right
+    moves = jnp.zeros(NUM_ACTIONS, bool)
+    moves = moves.at[jnp.where(door_in_way, TOGGLE, FORWARD)].set(tied[0]).at[LEFT].set(tied[1]).at[RIGHT].set(tied[2])
+    single = jax.nn.one_hot(action, NUM_ACTIONS, dtype=bool)
+    return action, jnp.where(finished | at_target | ~tied.any(), single, moves)
