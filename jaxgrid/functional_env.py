@@ -48,8 +48,9 @@ def check_action(action) -> None:
     """Raise a TypeError for an action that is not an integer (a bool, a float) and a ValueError for one
     that is not a scalar in 0 .. NUM_ACTIONS - 1.
 
-    Only concrete values are checked (a Python int, a NumPy or an un-traced JAX value); inside `jit` or
-    `vmap` the action is a tracer and passes unchecked, so the check never changes a compiled program.
+    Only concrete values are checked (a Python int, a NumPy or an un-traced JAX value, which is read back:
+    one scalar transfer); inside `jit` or `vmap` the action is a tracer and passes unchecked, so the check
+    never changes a compiled program.
     """
     if isinstance(action, jax.core.Tracer):
         return
@@ -81,13 +82,12 @@ def _reset_where(params: EnvParams):
     One per `params` (hashable, static). Unbatched it is a `lax.cond`; its vmap rule generates only the
     rows that ended, `RESET_CHUNK_DIVISOR`-th of the batch per loop trip, and scatters them in."""
 
+    def fresh(key):
+        return _jaxgrid_reset(key, params)
+
     @custom_vmap
     def reset_where(done, key, state, obs):
-        return jax.lax.cond(done, lambda: _fresh(key), lambda: (state, obs))
-
-    def _fresh(key):
-        state, obs = _jaxgrid_reset(key, params)
-        return state, obs
+        return jax.lax.cond(done, lambda: fresh(key), lambda: (state, obs))
 
     @reset_where.def_vmap
     def reset_where_batched(axis_size, in_batched, done, key, state, obs):
@@ -100,7 +100,7 @@ def _reset_where(params: EnvParams):
         def generate_chunk(carry):
             state, obs, pending = carry
             rows = jnp.nonzero(pending, size=chunk, fill_value=axis_size)[0]  # axis_size = no row: dropped
-            new_state, new_obs = jax.vmap(_fresh)(key[jnp.minimum(rows, axis_size - 1)])
+            new_state, new_obs = jax.vmap(fresh)(key[jnp.minimum(rows, axis_size - 1)])
             put = lambda old, new: old.at[rows].set(new, mode="drop")  # noqa: E731
             return (jax.tree.map(put, state, new_state), jax.tree.map(put, obs, new_obs),
                     pending.at[rows].set(False, mode="drop"))
