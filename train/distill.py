@@ -62,12 +62,13 @@ CSV_FIELDS = (
 class Run:
     """The output folder of one distillation run (CSV, plot, checkpoints) and its loop over epochs."""
 
-    def __init__(self, out: Path, cfg: DistillConfig, network: NetworkConfig, extra: dict, log, total_epochs: int = 0):
+    def __init__(self, out: Path, cfg: DistillConfig, network: NetworkConfig, extra: dict, log, total_epochs: int = 0,
+                 tensorboard: bool = False):  # fmt: skip
         self.out, self.cfg, self.network, self.extra, self.log = Path(out), cfg, network, extra, log
-        self.folder = RunFolder(out, "[distill]", log=log)
+        self.folder = RunFolder(out, "[distill]", log=log, tensorboard=tensorboard)
         self.folder.start_fresh(csv_names=("curve.csv",), also_refuse=("last",))
         self.folder.write_config(self.config())
-        self.curve = self.folder.csv("curve.csv", CSV_FIELDS)
+        self.curve = self.folder.csv("curve.csv", CSV_FIELDS, step="samples_seen")
         self.csv_path = self.curve.path
         self.samples_seen = 0
         self.loop = HostLoop("[distill]", total_epochs or math.inf, log=log)
@@ -206,18 +207,19 @@ def _init_learner(cfg: DistillConfig, teachers: Teachers, init_from: str | None,
 
 def distill(
     cfg: DistillConfig, teacher_paths: dict[str, str], out: str | os.PathLike, init_from: str | None = None,
-    log=print,
+    tensorboard: bool = False, log=print,
 ) -> dict:  # fmt: skip
     """The whole run: collect, train, and the DAgger rounds. Returns the summary (also written to
     out/summary.json), with `stopped` and `exit_code` as train/ppo.py's `train`."""
     out = Path(out)
-    RunFolder(out, "[distill]", log=log).check_writable()  # fail before any work
+    RunFolder(out, "[distill]", log=log, tensorboard=tensorboard).check_writable()  # fail before any work
     if init_from is not None:
         ckpt.resolve(init_from)
     teachers = load_teachers(teacher_paths)
     params = _init_learner(cfg, teachers, init_from, log)
     total_epochs = cfg.epochs + cfg.dagger_rounds * (cfg.dagger_epochs or cfg.epochs)
-    run = Run(out, cfg, teachers.network, dict(teachers=list(teachers.paths), init_from=init_from), log, total_epochs)
+    run = Run(out, cfg, teachers.network, dict(teachers=list(teachers.paths), init_from=init_from), log, total_epochs,
+              tensorboard)  # fmt: skip
     for kind, path, w in zip(KIND_NAMES, teachers.paths, cfg.kind_weights):
         log(f"[distill] teacher {kind}: {path}" + (f" (KL weight {w:g})" if w != 1.0 else ""))
     k_collect, k_split, k_fit, k_dagger = jax.random.split(jax.random.key(cfg.seed), 4)
@@ -312,6 +314,7 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, list[cli.Flag]]:
                    "(3 unless --dagger-rounds says otherwise)")  # fmt: skip
     g.add_argument("--out", default=None, help="run directory (default: runs/distill[-ppo]-s<seed>)")
     g.add_argument("--json", default=None, metavar="PATH", help="also write the summary here")
+    g.add_argument("--tensorboard", action="store_true", help="also write the CSV's scalars to <out>/tb/ (the tb extra)")
     return p.parse_args(argv), flags
 
 
@@ -327,7 +330,7 @@ def main(argv=None) -> int:
         cfg = config_from_args(args, flags)
         teachers = parse_teachers(args.teachers)
         out = args.out or f"runs/distill{'-ppo' if args.init_from else ''}-s{cfg.seed}"
-        summary = distill(cfg, teachers, out, init_from=args.init_from)
+        summary = distill(cfg, teachers, out, init_from=args.init_from, tensorboard=args.tensorboard)
     except (ckpt.CheckpointError, ValueError, FloatingPointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1 if isinstance(e, FloatingPointError) else EXIT_USAGE

@@ -199,11 +199,11 @@ class Search:
 class PopulationRun:
     """One population run's host loop: the population, its search state, its folder and CSVs."""
 
-    def __init__(self, cfg: PBTConfig, out, resume: bool, num_devices: int | None, log):
+    def __init__(self, cfg: PBTConfig, out, resume: bool, num_devices: int | None, log, tensorboard: bool = False):
         self.cfg, self.lead = cfg, distributed.is_main()
         self.say = log if self.lead else (lambda *_: None)
         self.tag = f"[pbt {cfg.ppo.task}]"
-        self.folder = RunFolder(out, self.tag, self.lead, self.say)
+        self.folder = RunFolder(out, self.tag, self.lead, self.say, tensorboard=tensorboard)
         self.folder.check_writable()
         self.pop = Population(cfg, make_mesh(num_devices))
         self.start_update, self.wall0 = self._start(resume)
@@ -211,8 +211,8 @@ class PopulationRun:
                                       processes=jax.process_count()))  # fmt: skip
         n = cfg.population
         curve_fields = ["update", "agent_env_steps", "total_env_steps", "wall_s", "steps_per_s"]
-        self.curve = self.folder.csv("curve.csv", curve_fields + [f"return_{a}" for a in range(n)])
-        self.population_csv = self.folder.csv("population.csv", POP_FIELDS)
+        self.curve = self.folder.csv("curve.csv", curve_fields + [f"return_{a}" for a in range(n)], step="update")
+        self.population_csv = self.folder.csv("population.csv", POP_FIELDS, step="update", series="agent")
         if self.start_update == 0:
             self.write_population(0, 0, np.zeros(n), np.full(n, -1))
 
@@ -326,11 +326,12 @@ def train_population(
     ckpt_minutes: float = 5.0,
     log_seconds: float = 10.0,
     time_limit_s: float | None = None,
+    tensorboard: bool = False,
     log=print,
 ) -> dict:
     """Run (or continue) a population run in `out`; returns the best agent's summary (with
-    `stopped` and `exit_code` as train/ppo.py's `train`)."""
-    run = PopulationRun(cfg, out, resume, num_devices, log)
+    `stopped` and `exit_code` as train/ppo.py's `train`; `tensorboard`: the CSVs' rows also in `out/tb/`)."""
+    run = PopulationRun(cfg, out, resume, num_devices, log, tensorboard)
     n, batch, num_updates = cfg.population, cfg.ppo.batch_size, cfg.ppo.num_updates
     run.say(f"{run.tag} {n} agents x {num_updates} updates x {batch:,} samples, exploit every {cfg.interval} "
             f"updates ({cfg.proposal}), {run.pop.mesh.devices.size} device(s) in {jax.process_count()} process(es), "
@@ -380,6 +381,7 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, list[cli.Flag], list[cli.
     g.add_argument("--ckpt-minutes", type=float, default=5.0, help="minutes between checkpoints (default: 5)")
     g.add_argument("--log-seconds", type=float, default=10.0, help="seconds between progress lines (default: 10)")
     g.add_argument("--time-limit", type=float, default=None, metavar="MINUTES", help="checkpoint and stop after this long")
+    g.add_argument("--tensorboard", action="store_true", help="also write the CSVs' scalars to <out>/tb/ (the tb extra)")
     distributed.add_cli_args(p)
     args = p.parse_args(argv)
     return args, pbt_flags, agent_flags
@@ -418,7 +420,8 @@ def main(argv=None) -> int:
             cfg = config_from_args(args, pbt_flags, agent_flags)
         result = train_population(cfg, out, resume=args.resume, num_devices=args.devices, ckpt_minutes=args.ckpt_minutes,
                                   log_seconds=args.log_seconds,
-                                  time_limit_s=None if args.time_limit is None else 60 * args.time_limit)  # fmt: skip
+                                  time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
+                                  tensorboard=args.tensorboard)  # fmt: skip
     except (ckpt.CheckpointError, TrainingDiverged, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_DIVERGED if isinstance(e, TrainingDiverged) else EXIT_USAGE

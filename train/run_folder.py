@@ -4,7 +4,9 @@ around the jitted core.
 `RunFolder`: resume from the newest valid checkpoint (corrupt newer steps set aside) or refuse a
 folder that already holds one, drop CSV rows a killed run logged after its checkpoint and torn
 rows, keep the CSVs of a run that saved no checkpoint as `<name>.bak`, write config.json with
-the run's metadata (git commit, package versions), append whole CSV rows (fsynced).
+the run's metadata (git commit, package versions), append whole CSV rows (fsynced) and, with
+`tensorboard=True` (the `--tensorboard` flag; tensorboardX, the `tb` extra), the same rows as
+TensorBoard scalars in `<out>/tb/`.
 `HostLoop`: the stop conditions (done, time limit, SIGINT / SIGTERM), when to log and
 checkpoint, and the progress line's speed and ETA (the first call, which compiles, is not
 timed). A trainer's loop body stays its own; the bookkeeping around it is this module.
@@ -62,13 +64,51 @@ def run_metadata() -> dict:
                 host=platform.node(), started=datetime.datetime.now().isoformat(timespec="seconds"))
 
 
+TB_DIR = "tb"
+TB_MISSING = "--tensorboard needs tensorboardX: pip install 'jaxgrid-planner[tb]' (or pip install tensorboardX)"
+
+
+def scalar_writer_class():
+    """tensorboardX's SummaryWriter, imported only when asked for; ValueError (exit 2 in the CLIs) without it."""
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        raise ValueError(TB_MISSING) from None
+    return SummaryWriter
+
+
+class ScalarRows:
+    """CSV rows as TensorBoard scalars: every numeric field but the step field, tagged `<csv name>/<field>`
+    (`<csv name>/<series><value>/<field>` when rows of one step differ by a `series` field, e.g. PBT's agent)."""
+
+    def __init__(self, writer, prefix: str, step_field: str, series_field: str | None = None):
+        self.writer, self.prefix, self.step_field, self.series_field = writer, prefix, step_field, series_field
+
+    def write(self, rows):
+        for row in rows:
+            step = int(float(row[self.step_field]))
+            prefix = self.prefix
+            if self.series_field is not None:
+                prefix = f"{prefix}/{self.series_field}{row[self.series_field]}"
+            for name, value in row.items():
+                if name in (self.step_field, self.series_field):
+                    continue
+                try:
+                    number = float(value)
+                except (TypeError, ValueError):  # an empty or text cell has no scalar
+                    continue
+                self.writer.add_scalar(f"{prefix}/{name}", number, step)
+        self.writer.flush()
+
+
 class CsvLog:
     """An append-only CSV: the header when the file is new, then whole rows, each `write` one
     write call, flushed and fsynced (a crash leaves at most one torn last row, which `cut_csv`
-    drops on resume). `enabled=False` (a process other than 0) writes nothing."""
+    drops on resume). `enabled=False` (a process other than 0) writes nothing. `scalars`
+    (a ScalarRows) also gets every row written."""
 
-    def __init__(self, path: Path, fields, enabled: bool = True):
-        self.path, self.fields, self.enabled = path, tuple(fields), enabled
+    def __init__(self, path: Path, fields, enabled: bool = True, scalars: ScalarRows | None = None):
+        self.path, self.fields, self.enabled, self.scalars = path, tuple(fields), enabled, scalars
         self._file = open(path if enabled else os.devnull, "a", newline="")
         if enabled and path.stat().st_size == 0:
             self._append(lambda w: w.writeheader())
@@ -83,17 +123,24 @@ class CsvLog:
 
     def write(self, *rows: dict):
         self._append(lambda w: w.writerows(rows))
+        if self.enabled and self.scalars is not None:
+            self.scalars.write(rows)
 
     def close(self):
         self._file.close()
 
 
 class RunFolder:
-    """One run's output folder. `lead` is False on every process but 0 (those write no files)."""
+    """One run's output folder. `lead` is False on every process but 0 (those write no files).
+    `tensorboard=True` checks now that tensorboardX is importable (ValueError if not) and writes
+    every CSV's rows to `<out>/tb/` too."""
 
-    def __init__(self, out: str | os.PathLike, tag: str, lead: bool = True, log=print):
+    def __init__(self, out: str | os.PathLike, tag: str, lead: bool = True, log=print, tensorboard: bool = False):
         self.out, self.tag, self.lead, self.log = Path(out), tag, lead, log
         self._csvs: list[CsvLog] = []
+        self._writer_class = scalar_writer_class() if tensorboard else None
+        self._writer = None
+        self._purge_step: int | None = None  # set by cut_csv: TensorBoard hides the killed run's later events
 
     def check_writable(self):
         """Fail now, before any compiling, when the folder cannot be written: try a scratch file in
@@ -157,6 +204,7 @@ class RunFolder:
     def cut_csv(self, name: str, column: str, last: float):
         """Drop the rows of `name` whose `column` exceeds `last` (what a killed run logged after its
         checkpoint) and any torn or garbled row, with a one-line warning for those."""
+        self._purge_step = int(last) + 1
         if self.lead:
             torn = curves.truncate_rows(self.out / name, column, last)
             if torn:
@@ -170,8 +218,17 @@ class RunFolder:
             self.out.mkdir(parents=True, exist_ok=True)
             (self.out / "config.json").write_text(json.dumps(dict(config, run=run_metadata()), indent=2))
 
-    def csv(self, name: str, fields) -> CsvLog:
-        log = CsvLog(self.out / name, fields, self.lead)
+    def csv(self, name: str, fields, step: str | None = None, series: str | None = None) -> CsvLog:
+        """The CSV `name`; with tensorboard, its rows also become scalars at the step in column `step`
+        (resumed runs: the column `cut_csv` cut at, so TensorBoard drops the same rows), split by `series`."""
+        scalars = None
+        if self._writer_class is not None and self.lead:
+            if step is None:
+                raise ValueError(f"{name}: a TensorBoard log needs the CSV's step column")
+            if self._writer is None:
+                self._writer = self._writer_class(str(self.out / TB_DIR), purge_step=self._purge_step)
+            scalars = ScalarRows(self._writer, Path(name).stem, step, series)
+        log = CsvLog(self.out / name, fields, self.lead, scalars)
         self._csvs.append(log)
         return log
 
@@ -179,6 +236,9 @@ class RunFolder:
         for c in self._csvs:
             c.close()
         self._csvs.clear()
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
 
 
 class HostLoop:

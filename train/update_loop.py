@@ -119,6 +119,7 @@ def train(
     log_seconds: float = 10.0,
     time_limit_s: float | None = None,
     stop_after_updates: int | None = None,
+    tensorboard: bool = False,
     log=print,
 ) -> dict:
     """Run (or continue) a training run writing into `out`; returns the last metrics (with
@@ -126,7 +127,8 @@ def train(
 
     `time_limit_s` / `stop_after_updates` end this call early (with a checkpoint) so that a
     later `resume=True` call continues the run. With several processes (train/distributed.py)
-    every process runs this loop; only process 0 logs and writes the CSV and plot."""
+    every process runs this loop; only process 0 logs and writes the CSV and plot.
+    `tensorboard` also writes the CSV's rows to `out/tb/` (tensorboardX)."""
     lead = distributed.is_main()
     log = log if lead else (lambda *_: None)
     mesh = make_mesh(num_devices)
@@ -135,7 +137,7 @@ def train(
         raise ValueError(f"num_envs ({cfg.num_envs}) and the minibatch ({cfg.minibatch_size}) must divide over {n_dev} devices")
     if updates_per_call < 1:
         raise ValueError(f"updates_per_call must be positive, got {updates_per_call}")
-    folder = RunFolder(out, f"[{cfg.task}]", lead, log)
+    folder = RunFolder(out, f"[{cfg.task}]", lead, log, tensorboard=tensorboard)
     folder.check_writable()
     fns = algo.make_update(cfg, mesh)
     runner, start_update, wall0 = _start(cfg, fns, folder, resume, init_from, log)
@@ -148,7 +150,7 @@ def train(
     )
     stop_at = cfg.num_updates if stop_after_updates is None else min(cfg.num_updates, start_update + stop_after_updates)
     loop = HostLoop(f"[{cfg.task}]", stop_at, start_update, time_limit_s, ckpt_minutes, log_seconds, log)
-    curve = folder.csv("curve.csv", algo.columns)
+    curve = folder.csv("curve.csv", algo.columns, step="env_steps")
     last_metrics: dict = {}
     try:
         with loop:
@@ -219,6 +221,7 @@ def parse_args(algo: Algorithm, argv=None) -> tuple[argparse.Namespace, list[cli
     g.add_argument("--updates-per-call", type=int, default=1, help="updates per jitted call (default: 1)")
     g.add_argument("--ckpt-minutes", type=float, default=5.0, help="minutes between checkpoints (default: 5)")
     g.add_argument("--log-seconds", type=float, default=10.0, help="seconds between progress lines (default: 10)")
+    g.add_argument("--tensorboard", action="store_true", help="also write the CSV's scalars to <out>/tb/ (the tb extra)")
     g.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
                    help="checkpoint and stop after this long (continue later with --resume)")
     distributed.add_cli_args(p)
@@ -262,7 +265,7 @@ def main(algo: Algorithm, argv=None) -> int:
         result = train(
             algo, cfg, out, resume=args.resume, init_from=args.init_from, num_devices=args.devices,
             updates_per_call=args.updates_per_call, ckpt_minutes=args.ckpt_minutes, log_seconds=args.log_seconds,
-            time_limit_s=None if args.time_limit is None else 60 * args.time_limit,
+            time_limit_s=None if args.time_limit is None else 60 * args.time_limit, tensorboard=args.tensorboard,
         )  # fmt: skip
     except (ckpt.CheckpointError, TrainingDiverged, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
