@@ -23,14 +23,18 @@ def read_scalars(out) -> dict[str, list[tuple[int, float]]]:
     assert files, f"no event file in {out / TB_DIR}"
     scalars: dict[str, list[tuple[int, float]]] = {}
     for path in files:
-        data, pos = path.read_bytes(), 0
-        while pos < len(data):
-            (length,) = struct.unpack_from("<Q", data, pos)
-            event = event_pb2.Event.FromString(data[pos + 12 : pos + 12 + length])
-            pos += 12 + length + 4
+        for event in read_events(path):
             for value in event.summary.value:
                 scalars.setdefault(value.tag, []).append((event.step, value.simple_value))
     return scalars
+
+
+def read_events(path):
+    data, pos = path.read_bytes(), 0
+    while pos < len(data):
+        (length,) = struct.unpack_from("<Q", data, pos)
+        yield event_pb2.Event.FromString(data[pos + 12 : pos + 12 + length])
+        pos += 12 + length + 4
 
 
 def test_csv_rows_become_scalars_at_their_step(tmp_path):
@@ -47,6 +51,23 @@ def test_csv_rows_become_scalars_at_their_step(tmp_path):
         "population/agent0/score": [(1, pytest.approx(0.1))],
         "population/agent1/score": [(1, pytest.approx(0.9))],
     }
+
+
+def test_a_resumed_run_purges_the_events_after_its_checkpoint(tmp_path):
+    """TensorBoard drops earlier events at or after a SessionLog START's step: the rows cut_csv drops."""
+    first = RunFolder(tmp_path, "[t]", log=lambda s: None, tensorboard=True)
+    first.csv("curve.csv", ("env_steps", "loss"), step="env_steps").write(
+        dict(env_steps=64, loss=1.0), dict(env_steps=128, loss=2.0))  # fmt: skip
+    first.close()
+    again = RunFolder(tmp_path, "[t]", log=lambda s: None, tensorboard=True)
+    again.cut_csv("curve.csv", "env_steps", 64)  # the checkpoint was at 64 env steps
+    again.csv("curve.csv", ("env_steps", "loss"), step="env_steps").write(dict(env_steps=128, loss=3.0))
+    again.close()
+    files = sorted((tmp_path / TB_DIR).glob("events.out.tfevents.*"))
+    assert len(files) == 2
+    starts = [e.step for e in read_events(files[1]) if e.HasField("session_log")]
+    assert starts == [65]
+    assert read_scalars(tmp_path)["curve/loss"] == [(64, 1.0), (128, 2.0), (128, 3.0)]  # what TensorBoard purges
 
 
 def test_without_the_flag_no_tb_folder(tmp_path):

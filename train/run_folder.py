@@ -226,7 +226,9 @@ class RunFolder:
             if step is None:
                 raise ValueError(f"{name}: a TensorBoard log needs the CSV's step column")
             if self._writer is None:
-                self._writer = self._writer_class(str(self.out / TB_DIR), purge_step=self._purge_step)
+                # the suffix keeps a resumed run's file from replacing one opened in the same second
+                self._writer = self._writer_class(str(self.out / TB_DIR), purge_step=self._purge_step,
+                                                  filename_suffix=f".{time.time_ns()}")  # fmt: skip
             scalars = ScalarRows(self._writer, Path(name).stem, step, series)
         log = CsvLog(self.out / name, fields, self.lead, scalars)
         self._csvs.append(log)
