@@ -268,7 +268,8 @@ def train(cfg: MoEConfig, expert_paths: dict[str, str], out: str, command: str =
     log_csv.write(*(dict(epoch=e + 1, loss=f"{loss[e]:.6g}", train_accuracy=f"{acc[e]:.6g}") for e in range(len(loss))))
     folder.close()
     _plot(loss, acc, Path(out) / "curve.png")
-    expert_steps = [int(ckpt.load(p).meta["env_steps"]) for p in experts.paths]
+    # each expert's whole training (its checkpoint's total over chained runs, where recorded)
+    expert_steps = [int((m := ckpt.load(p).meta).get("total_env_steps", m["env_steps"])) for p in experts.paths]
     config = dict(network=experts.network.to_dict(), task="all",
                   moe=dict(gate=dataclasses.asdict(gate_config), experts=expert_paths, train=dataclasses.asdict(cfg)))  # fmt: skip
     meta = dict(env_steps=0, total_env_steps=sum(expert_steps), wall_s=summary["train_s"], command=command,
