@@ -1,9 +1,10 @@
 """The committed checkpoints reproduce the numbers checkpoints/README.md reports for them.
 
 benchmarks/table8.py writes that table from `train/evaluate.py`; re-running the evaluation
-on the same fixed eval episodes must land inside the reported 95% interval (it is greedy and
-deterministic, so it normally matches to the digit; the interval leaves room for a
-different CPU's float rounding flipping a few argmaxes)."""
+on the same fixed eval episodes must give the reported mean within `TOLERANCE_X100` (it is greedy
+and deterministic, so it normally matches to the digit; the tolerance is a regression threshold that
+leaves room for a different CPU's float rounding flipping a few argmaxes, far below the 95% interval's
+half-width of about 2 points)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ ROW = re.compile(
 EPISODES = re.compile(r"`train/evaluate.py` over (\d+) episodes")
 # the cheapest rows to re-run in CI (short episodes); the rest are reproduced by benchmarks/table8.py
 CHECKED = ("goto_goal_ft", "all")
+TOLERANCE_X100 = 0.5  # reward x 100: a regression threshold, not a confidence interval
 
 
 def readme_rows() -> dict[str, dict]:
@@ -45,8 +47,8 @@ def test_evaluate_reproduces_the_readme_number(name):
     row = rows[name]
     report = ev.evaluate("model", row["task"], episodes, ROOT / "checkpoints" / name)
     got = next((r for r in report["rows"] if r["subtask"] == "overall"), report["rows"][0])
-    assert float(row["lo"]) <= got["reward_x100"] <= float(row["hi"]), (got["reward_x100"], row)
-    assert got["reward_ci"][0] <= float(row["mean"]) <= got["reward_ci"][1]
+    assert abs(got["reward_x100"] - float(row["mean"])) <= TOLERANCE_X100, (got["reward_x100"], row)
+    assert [round(v, 1) for v in got["reward_ci"]] == pytest.approx([float(row["lo"]), float(row["hi"])], abs=TOLERANCE_X100)
 
 
 @pytest.mark.parametrize("doc", ["docs/RESULTS.md", "checkpoints/README.md"])

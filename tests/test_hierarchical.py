@@ -23,7 +23,7 @@ from planner.scene_io import canonical_text
 from planner.symbolic import SymbolicPlanner
 from planner.verify import verify
 from train import evaluate as ev
-from train.episode_log import EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, replay
+from train.episode_log import EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, WRONG_PLAN, replay
 from train.executors import oracle_policy
 from train.executors import Executor
 from train.hierarchy import LoopConfig, run_hierarchical
@@ -210,6 +210,30 @@ def test_replan_sees_the_current_scene_and_a_garbage_planner_is_an_invalid_plan(
     assert garbage.attribution == INVALID_PLAN and "numbered" in garbage.plans[0].error
 
 
+def two_rooms_box_without_the_key():
+    """The grey door's key is nowhere in sight, so by the generator's rule it is in the grey box; this box
+    holds a ball instead (contents the scene text cannot show)."""
+    return build_state(
+        n_rooms=2, doors=[Door(("left", "right"), "grey", locked=True)], door_cells=[(5, 4)],
+        objects=[("goal", (2, 2)), ("grey box", (8, 2), "ball"), ("red key", (7, 8))],
+        agent=((7, 2), 0), mission="go to goal",
+    )  # fmt: skip
+
+
+def test_a_plan_valid_on_the_text_but_not_on_the_true_scene_is_the_planners_fault():
+    """The symbolic planner trusts the rule; the true box breaks it. The oracle executor carries out
+    what it can and the episode fails, and the blame is the plan's, not the executor's."""
+    wrong, right = two_rooms_box_without_the_key(), two_rooms_boxed_key()
+    logs, _ = run_hierarchical(oracle(), SymbolicPlanner(), verify, PARAMS, batch([wrong, right] * (E // 2)),
+                               jax.random.key(0), LoopConfig(max_replans=1))  # fmt: skip
+    for log in logs[0::2]:
+        first = log.plans[0]
+        assert first.steps == ("toggle grey box", "pick up grey key", "toggle grey door", "go to goal")
+        assert first.valid and not first.valid_true and not log.success
+        assert (log.attribution, log.failed_subtask, log.failed_kind) == (WRONG_PLAN, None, None)
+    assert all(log.success and log.attribution is None for log in logs[1::2])  # the same plan where the rule holds
+
+
 class BrokenPlanner:
     name = "broken"
 
@@ -278,6 +302,28 @@ def test_benchmark_end_to_end(tmp_path, capsys):
     assert len(episodes) == E * n_planners and all(e["plans"] and e["subtasks"] for e in episodes)
     assert len((out / "episodes.csv").read_text().splitlines()) == E * n_planners + 1
     assert len(list((out / "gifs").glob("*/ep*_success.gif"))) == n_planners
+
+
+@pytest.mark.slow
+def test_benchmark_attribution_with_a_committed_executor_matches_its_episodes(tmp_path, capsys):
+    """A real executor that fails some episodes: the row's failure counts are the episodes' verdicts, and the
+    printed attribution table shows the same numbers."""
+    rows_json, out = tmp_path / "rows.json", tmp_path / "out"
+    assert bench.main(["--episodes", str(E), "--planner", "symbolic", "--executor", "distilled", "--out", str(out),
+                       "--json", str(rows_json), "--no-gif", "--no-cache"]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    (record,) = json.loads(rows_json.read_text())
+    episodes = json.loads((out / "episodes.json").read_text())
+    verdicts = [e["attribution"] for e in episodes if not e["success"]]
+    assert record["failed"] == len(verdicts) > 0 and all(verdicts)
+    assert record["failures"] == {cat: verdicts.count(cat) for cat in record["failures"]}
+    executor_failures = [f"{e['failed_subtask']}:{e['failed_kind']}" for e in episodes if e["attribution"] == EXECUTOR]
+    assert sum(record["executor_failures_by_subtask"].values()) == len(executor_failures)
+    assert record["success_rate"] == pytest.approx(1 - len(verdicts) / E)
+    f = record["failures"]
+    row = next(line for line in printed.splitlines()[::-1] if line.startswith("symbolic + distilled"))
+    assert row.split()[3:8] == [str(v) for v in (record["failed"], f["invalid_plan"], f["valid_but_wrong_plan"],
+                                                  f["executor_failure"], f["timeout"])]  # fmt: skip
 
 
 def test_benchmark_rejects_unknown_names(capsys):

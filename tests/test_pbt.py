@@ -193,7 +193,12 @@ def test_two_process_distributed_launch_completes_a_tiny_run(tmp_path):
     env = _env(XLA_FLAGS=FAST_XLA)
     procs = [subprocess.Popen(args + ["--process-id", str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for i in range(2)]  # fmt: skip
-    outs = [p.communicate(timeout=600) for p in procs]
+    try:
+        outs = [p.communicate(timeout=600) for p in procs]
+    finally:  # a timeout or a failed first process must not leave the other one waiting on its coordinator
+        for p in procs:
+            p.kill()
+            p.wait()
     for p, (stdout, stderr) in zip(procs, outs):
         assert p.returncode == 0, stderr[-3000:]
     assert "2 device(s) in 2 process(es)" in outs[0][0]  # one CPU device per process, one mesh over both

@@ -76,3 +76,92 @@ def test_chat_rendering_turns_qwen3_thinking_off():
     on = render_chat(QWEN3_LIKE, messages, True, thinking=True, bos="", eos="")
     assert off == "<|im_start|>system\nrules<|im_end|>\n<|im_start|>user\nscene<|im_end|>\n<|im_start|>assistant\n<think>\n\n</think>\n\n"
     assert on == off[: -len("<think>\n\n</think>\n\n")]
+
+
+# --- the key the llama.cpp planner really uses ----------------------------------------------------
+
+# sha256 of every prompt text the model can see (system prompt, worked examples, back-prompts), per
+# PROMPT_VERSION. A prompt edit fails this test until PROMPT_VERSION is bumped, so a cached plan from the old
+# prompt is never served for the new one; then add the new version's hash here.
+PROMPT_SHA256 = {"p1": "5339a70639053b1820db3b1af5fe6974790e52007f79fc1076dd336d5818b61e"}
+
+# One other valid value for every LlamaConfig / DecodeConfig field; a new field fails the coverage check below
+# until it is listed here (in the key) or in NOT_IN_KEY (with the reason it cannot change a plan).
+OTHER_LLAMA = dict(n_ctx=2048, seed=1, temperature=0.7, max_tokens=100, thinking=True, decoder="choices")
+OTHER_DECODE = dict(mode="grammar", grammar_steps="useful", max_steps=6, repairs=0, fallback=False, shortest=False)
+NOT_IN_KEY = dict(model="enters by its file's hash", n_threads="speed only", n_batch="speed only", decode="its fields")
+
+SCENE = (
+    "The scene contains:\nTwo rooms. Left and right.\nThere is a locked red door between the rooms\n"
+    "Left room contains:\n- goal\nRight room contains:\n- robot\n- red key\nMission: go to goal"
+)
+
+
+def offline_planner(model_file, config=None):
+    """A LlamaCppPlanner with no model loaded: cache_key reads only its config and its model file."""
+    from planner.llama import LlamaConfig, LlamaCppPlanner
+
+    planner = object.__new__(LlamaCppPlanner)
+    planner.config, planner.model_path, planner._model_sha = config or LlamaConfig(), model_file, None
+    return planner
+
+
+@pytest.fixture
+def model_file(tmp_path):
+    path = tmp_path / "model.gguf"
+    path.write_bytes(b"GGUF fake weights")
+    return path
+
+
+def test_every_config_field_is_in_the_key_or_named_as_not(model_file):
+    from planner.decoding import DecodeConfig
+    from planner.llama import LlamaConfig
+
+    assert {f.name for f in dataclasses.fields(LlamaConfig)} == set(OTHER_LLAMA) | set(NOT_IN_KEY)
+    assert {f.name for f in dataclasses.fields(DecodeConfig)} == set(OTHER_DECODE)
+    base = offline_planner(model_file).cache_key(SCENE)
+    for name, value in OTHER_LLAMA.items():
+        assert offline_planner(model_file, LlamaConfig(**{name: value})).cache_key(SCENE) != base, name
+    for name, value in OTHER_DECODE.items():
+        config = LlamaConfig(decode=DecodeConfig(**{name: value}))
+        assert offline_planner(model_file, config).cache_key(SCENE) != base, f"decode.{name}"
+    for name in ("n_threads", "n_batch"):
+        assert offline_planner(model_file, LlamaConfig(**{name: 3})).cache_key(SCENE) == base, name
+
+
+def test_the_model_enters_the_key_by_its_contents(model_file, tmp_path):
+    base = offline_planner(model_file).cache_key(SCENE)
+    same_bytes = tmp_path / "renamed.gguf"
+    same_bytes.write_bytes(model_file.read_bytes())
+    other = tmp_path / "other.gguf"
+    other.write_bytes(b"GGUF other weights")
+    assert offline_planner(same_bytes).cache_key(SCENE) == base
+    assert offline_planner(other).cache_key(SCENE) != base
+
+
+def test_the_scene_enters_the_key_canonically(model_file):
+    planner = offline_planner(model_file)
+    assert planner.cache_key(SCENE.lower()) == planner.cache_key(SCENE)
+    assert planner.cache_key(SCENE.replace("go to goal", "pick up red key")) != planner.cache_key(SCENE)
+
+
+def prompt_sha256() -> str:
+    import hashlib
+    import json
+
+    from planner.prompt import plan_messages, repair_message, shorter_message
+    from planner.verify import verify
+
+    texts = dict(chat=plan_messages(SCENE), repair=repair_message(verify(["go to goal"], SCENE)),
+                 shorter=shorter_message(5, 3))  # fmt: skip
+    return hashlib.sha256(json.dumps(texts, sort_keys=True).encode()).hexdigest()
+
+
+def test_a_prompt_change_bumps_the_prompt_version():
+    from planner.prompt import PROMPT_VERSION
+
+    assert PROMPT_VERSION in PROMPT_SHA256, f"PROMPT_VERSION {PROMPT_VERSION!r} has no pinned hash: add {prompt_sha256()}"
+    assert prompt_sha256() == PROMPT_SHA256[PROMPT_VERSION], (
+        f"the prompt text changed under PROMPT_VERSION {PROMPT_VERSION!r}: bump it (planner/prompt.py) so old cached "
+        f"plans are not served, and pin the new hash {prompt_sha256()}"
+    )
