@@ -294,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--executor", default=DEFAULT_EXECUTORS,
                    help=f"comma list of {', '.join(EXECUTORS)}, NAME=PATH for a checkpoint (default {DEFAULT_EXECUTORS})")
     p.add_argument("--model", action="append", default=[], metavar="PATH",
-                   help="a user GGUF file: adds its rows for the LLM modes in --planner (verified if none); repeatable")
+                   help="a user GGUF file or hf:OWNER/REPO/FILE.gguf: adds its rows for the LLM modes in --planner (verified if none); repeatable")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="eval seed (default: train/evaluate.py's)")
     p.add_argument("--out", type=Path, default=Path("out/hierarchical"), help="per-episode CSV/JSON and GIFs")
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="one record per table row")

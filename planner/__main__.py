@@ -31,7 +31,7 @@ class UsageError(Exception):
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m planner", description="Plan a scene described in the SPEC Part B 2 text format.")
     parser.add_argument("--scene-file", required=True, help="scene text file, or - for stdin")
-    parser.add_argument("--model", default=None, help="GGUF file path, or 'smollm2' for the embedded model (default)")
+    parser.add_argument("--model", default=None, help="GGUF file path, hf:OWNER/REPO/FILE.gguf (the hub extra), or 'smollm2' for the embedded model (default)")
     parser.add_argument("--mode", default="verified", choices=MODES + ("symbolic",))
     parser.add_argument("--grammar-steps", default="valid", choices=GRAMMAR_STEPS, help="what a grammar allows before the mission")
     parser.add_argument("--repairs", type=int, default=2, help="back-prompts after an invalid plan (verified mode)")
@@ -73,11 +73,10 @@ def make_planner(args):
     if args.ollama:
         from planner.ollama import OllamaPlanner
 
-        if args.mode != "free":
-            steps = "none"
-        decode = DecodeConfig(mode=args.mode, grammar_steps=steps, repairs=args.repairs, fallback=not args.no_fallback)
-        try:
-            return OllamaPlanner(model=args.model or "qwen3:30b", host=args.ollama, decode=decode)
+        try:  # grammar steps become a JSON schema there (Ollama's structured outputs)
+            decode = DecodeConfig(mode=args.mode, grammar_steps=steps, repairs=args.repairs, fallback=not args.no_fallback)
+            return OllamaPlanner(model=args.model or "qwen3:30b", host=args.ollama, decode=decode,
+                                 think=True if args.thinking else None)  # fmt: skip
         except ValueError as err:
             raise UsageError(str(err)) from None
     from planner.cache import PlanCache
