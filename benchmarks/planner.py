@@ -216,14 +216,28 @@ DEFAULT_ROWS = (
 
 
 def parse_row(spec: str) -> tuple[str, str, str]:
-    """"mode:grammar_steps:decoder", e.g. "verified:valid:gbnf" (free mode: "free:none:-")."""
+    """"mode:grammar_steps:decoder", e.g. "verified:valid:gbnf" (free mode: "free:none:-"); ValueError if malformed."""
     parts = spec.split(":")
     if len(parts) != 3:
-        raise SystemExit(f"--rows entry {spec!r} is not mode:grammar_steps:decoder")
-    DecodeConfig(mode=parts[0], grammar_steps=parts[1])  # validates mode and steps
+        raise ValueError(f"--rows entry {spec!r} is not mode:grammar_steps:decoder")
+    try:
+        DecodeConfig(mode=parts[0], grammar_steps=parts[1])  # validates mode and steps
+    except ValueError as err:
+        raise ValueError(f"--rows entry {spec!r}: {err}") from None
     if parts[2] not in ("gbnf", "choices", "-"):
-        raise SystemExit(f"--rows entry {spec!r}: decoder must be gbnf, choices or -")
+        raise ValueError(f"--rows entry {spec!r}: decoder must be gbnf, choices or -")
     return parts[0], parts[1], parts[2]
+
+
+def check_args(args) -> None:
+    """ValueError naming the option for a value no row could run with (before anything is loaded or decoded)."""
+    for option in ("generated", "free_generated", "cold", "repairs"):
+        if getattr(args, option) < 0:
+            raise ValueError(f"--{option.replace('_', '-')} must be >= 0, got {getattr(args, option)}")
+    if args.threads < 1:
+        raise ValueError(f"--threads must be at least 1, got {args.threads}")
+    for spec in args.rows:
+        parse_row(spec)
 
 
 def print_row(row: dict) -> None:
@@ -279,8 +293,11 @@ def main(argv=None) -> int:
         args.generated, args.free_generated = min(args.generated, 40), min(args.free_generated, 10)
         args.rows, args.cold = ["free:none:-", "grammar:valid:gbnf", "verified:valid:gbnf", "verified:valid:choices"], 1
 
-    for spec in args.rows:
-        parse_row(spec)
+    try:
+        check_args(args)
+    except ValueError as err:
+        print(f"benchmarks/planner.py: error: {err}", file=sys.stderr)
+        return 2
     print(f"# planner benchmark on {platform.node()} ({os.cpu_count()} cores), threads={args.threads}, "
           f"load average {os.getloadavg()[0]:.2f}", flush=True)
     paper = paper_cases()
