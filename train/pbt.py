@@ -141,6 +141,14 @@ def _scores(runners_recent) -> np.ndarray:
     return (ret * filled).sum(1) / n
 
 
+def gated_scores(recent_return: np.ndarray, recent_count: np.ndarray, start_scores: np.ndarray) -> np.ndarray:
+    """Each agent's score (P,): the mean of its last RECENT episodes (recent_return (P, RECENT),
+    recent_count (P,)) once it has finished RECENT since its last copy; until then the score it
+    started the interval with (a copied agent: its donor's), because the first episodes to end
+    after a copy are the short, successful ones."""
+    return np.where(recent_count >= RECENT, _scores((recent_return, recent_count)), start_scores)
+
+
 POP_FIELDS = ("interval", "update", "agent_env_steps", "agent", "score", "start_score", "donor") + HYPER_FIELDS
 
 
@@ -263,8 +271,7 @@ class PopulationRun:
         dt = time.perf_counter() - t0
         loop.advance(1, batch * n, dt)
         update = loop.done
-        # a score needs RECENT episodes since the agent's last copy; until then it keeps its donor's
-        s.scores = np.where(recent[1] >= RECENT, _scores(recent), s.start_scores)
+        s.scores = gated_scores(*recent, s.start_scores)
         if not np.all(np.isfinite(loss)):
             bad = np.flatnonzero(~np.isfinite(loss)).tolist()
             raise TrainingDiverged(f"non-finite loss in update {update} for agents {bad}; stopped, the last checkpoint is kept")
