@@ -364,8 +364,6 @@ def test_resume_restores_the_saved_search_state_and_cuts_the_later_curve_rows(ki
         run.folder.close()
 
 
-@pytest.mark.xfail(strict=True, reason="curves.read_rows takes every cell for a number, so the cut drops every "
-                   "population.csv row (its normalize_advantage cell is True/False) as garbled")  # fmt: skip
 def test_resume_keeps_the_population_rows_up_to_the_checkpoint(killed, tmp_path, monkeypatch):
     _script(monkeypatch)
     lines = []

@@ -10,14 +10,22 @@ from pathlib import Path
 import numpy as np
 
 
+BOOLEANS = {"True": 1.0, "False": 0.0}  # how Python writes a bool cell (population.csv's flag hyperparameters)
+
+
+def cell_value(text: str) -> float:
+    """A CSV cell as a number: a float, or a bool as 1 / 0; ValueError for anything else."""
+    return BOOLEANS[text] if text in BOOLEANS else float(text)
+
+
 def _parse_row(line: str, width: int) -> list[str] | None:
-    """The values of one CSV line, or None when it is torn or garbled (not `width` numbers)."""
+    """The values of one CSV line, or None when it is torn or garbled (not `width` numbers or bools)."""
     try:
         values = next(csv.reader([line]), [])
         if len(values) != width:
             return None
         for v in values:
-            float(v)
+            cell_value(v)
         return values
     except (csv.Error, ValueError):
         return None
@@ -25,7 +33,7 @@ def _parse_row(line: str, width: int) -> list[str] | None:
 
 def read_rows(csv_path: Path) -> tuple[list[str], list[dict[str, str]], list[int]]:
     """(header, the whole rows as dicts, the line numbers of rows dropped as torn or garbled).
-    Every column is a number; a row with too few or too many values, or one that is not a number
+    Every column is a number (or a bool); a row with too few or too many values, or one that is not a number
     (what a full disk or a power loss leaves at the end of the file), is dropped."""
     with open(csv_path, newline="", errors="replace") as f:
         lines = f.read().splitlines()
@@ -47,7 +55,7 @@ def read_columns(csv_path: Path) -> dict[str, np.ndarray] | None:
     fields, rows, _ = read_rows(csv_path)
     if not rows:
         return None
-    return {k: np.array([float(r[k]) for r in rows]) for k in fields}
+    return {k: np.array([cell_value(r[k]) for r in rows]) for k in fields}
 
 
 def truncate_rows(csv_path: Path, column: str, last: float) -> list[int]:
