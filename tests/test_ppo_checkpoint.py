@@ -182,7 +182,9 @@ ckpt.save(sys.argv[1], 4096, params, dict(network={}, ppo={}), dict(update=1))
 @pytest.mark.slow
 def test_a_checkpoint_saved_on_two_devices_loads_on_one(tmp_path):
     # training runs data-parallel over 2 host devices; the committed models must load anywhere
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    # the session's XLA flags kept (the same compiler settings give the same initial parameters), plus 2 devices
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-c", SAVE_ON_TWO_DEVICES, str(tmp_path / "ckpt")], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -18,8 +18,11 @@
 3. The first action of a shortest path; `toggle` instead of `forward` in front of a
    closed or unlockable door.
 
-For the four subtasks every leg is exactly shortest, so the reward is the best possible.
-For complex missions the door order is greedy (nearest useful key, goal-side doors
+For the four subtasks every leg is exactly shortest among routes that leave keys, balls and
+boxes where they are (tests/test_oracle_bfs.py checks it against an independent search). The
+world allows more: picking up a ball in the way, or toggling an empty box away, is shorter on
+about 6% of generated subtask layouts (up to 9 steps), so the "ceiling" is the ceiling of a
+walker that does not move obstacles, a little below the true optimum. For complex missions the door order is greedy (nearest useful key, goal-side doors
 first), which is shortest on the generator's layouts in nearly all cases but not proven so.
 """
 
