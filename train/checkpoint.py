@@ -4,6 +4,8 @@ Layout (one orbax step directory per save, inside a run's `ckpt/` folder):
 
     RUN/ckpt/<env_step>/params      the network parameters (StandardSave)
                        /opt_state   the optimiser state, for `--resume` (optional)
+                       /run_state   the rest a trainer carries between updates (envs, layout pool, PRNG key,
+                                    episode statistics), for an exact `--resume` (optional; only resume reads it)
                        /config      JSON: {"format", "network": NetworkConfig, "task", and the trainer's
                                     own config: "ppo" (PPOConfig fields), "pbt" or "distill"}
                        /meta        JSON: {"env_steps", "update", "key", "wall_s", ...}
@@ -50,6 +52,7 @@ class Checkpoint:
     config: dict  # {"format", "network", "ppo"}
     meta: dict  # {"env_steps", "update", "key", ...}
     opt_state: Any = None  # only when asked for (`opt_state_like`)
+    run_state: Any = None  # only when asked for (`run_state_like`) and saved
 
 
 def trained_task(config: dict) -> str | None:
@@ -72,8 +75,11 @@ def save(
     meta: dict,
     opt_state=None,
     max_to_keep: int = 3,
+    run_state=None,
 ) -> Path:
-    """Write step `env_steps` under `run_ckpt_dir` (created if needed), keeping the newest `max_to_keep`."""
+    """Write step `env_steps` under `run_ckpt_dir` (created if needed), keeping the newest `max_to_keep`.
+    `run_state` (a tree of arrays, sharded or not) is what `--resume` needs beyond the parameters and
+    optimiser state to continue bit for bit; it gets its own item, so loading a model never reads it."""
     _quiet_orbax()
     directory = Path(run_ckpt_dir).absolute()
     items = dict(
@@ -83,6 +89,8 @@ def save(
     )
     if opt_state is not None:
         items["opt_state"] = ocp.args.StandardSave(opt_state)
+    if run_state is not None:
+        items["run_state"] = ocp.args.StandardSave(run_state)
     options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, enable_async_checkpointing=False, create=True)
     with ocp.CheckpointManager(directory, options=options) as manager:
         manager.save(int(env_steps), args=ocp.args.Composite(**items), force=True)
@@ -223,16 +231,20 @@ def _restore_target(tree):
     return jax.tree.map(leaf, tree)
 
 
-def load(path: str | os.PathLike, params_like=None, opt_state_like=None) -> Checkpoint:
-    """Read a checkpoint. `params_like` / `opt_state_like` are trees of arrays or
+def load(path: str | os.PathLike, params_like=None, opt_state_like=None, run_state_like=None) -> Checkpoint:
+    """Read a checkpoint. `params_like` / `opt_state_like` / `run_state_like` are trees of arrays or
     `jax.ShapeDtypeStruct`s giving the structure (and sharding) to restore into; without
     `params_like` the parameters come back as nested dicts of arrays, and the optimiser
-    state is only read when `opt_state_like` is given."""
+    state is only read when `opt_state_like` is given. The run state is read when
+    `run_state_like` is given and the step has one (steps saved before it existed: None)."""
     _quiet_orbax()
     step_dir = resolve(path)
     if opt_state_like is not None and not (step_dir / "opt_state").exists():
         raise CheckpointError(f"checkpoint at {step_dir} has no optimiser state (saved params-only), cannot resume")
-    verify(step_dir, REQUIRED_ITEMS + (("opt_state",) if opt_state_like is not None else ()))
+    if not (step_dir / "run_state").exists():
+        run_state_like = None
+    asked = tuple(name for name, like in (("opt_state", opt_state_like), ("run_state", run_state_like)) if like is not None)
+    verify(step_dir, REQUIRED_ITEMS + asked)
     if params_like is None:  # the saved structure, read from the checkpoint's own metadata
         try:
             params_like = ocp.StandardCheckpointer().metadata(step_dir.absolute() / "params").item_metadata.tree
@@ -245,6 +257,8 @@ def load(path: str | os.PathLike, params_like=None, opt_state_like=None) -> Chec
     )
     if opt_state_like is not None:
         items["opt_state"] = ocp.args.StandardRestore(_restore_target(opt_state_like))
+    if run_state_like is not None:
+        items["run_state"] = ocp.args.StandardRestore(_restore_target(run_state_like))
     try:
         restored = ocp.Checkpointer(ocp.CompositeCheckpointHandler()).restore(
             step_dir.absolute(), args=ocp.args.Composite(**items)
@@ -262,13 +276,14 @@ def load(path: str | os.PathLike, params_like=None, opt_state_like=None) -> Chec
     if bad:
         raise CheckpointError(f"checkpoint at {step_dir} holds non-finite parameters")
     return Checkpoint(
-        path=step_dir, params=params, config=config, meta=meta, opt_state=restored["opt_state"] if opt_state_like is not None else None
+        path=step_dir, params=params, config=config, meta=meta, opt_state=restored["opt_state"] if opt_state_like is not None else None,
+        run_state=restored["run_state"] if run_state_like is not None else None,
     )
 
 
 def export(src: str | os.PathLike, dst: str | os.PathLike, extra_meta: dict | None = None) -> Path:
     """Copy the parameters of checkpoint `src` into a fresh run folder `dst` without the
-    optimiser state (a third of the size: what gets committed under checkpoints/), adding
+    optimiser and run state (a third of the size or less: what gets committed under checkpoints/), adding
     `extra_meta` (e.g. the command that trained it) to its meta data."""
     source = load(src)
     dst = Path(dst)

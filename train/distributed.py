@@ -48,11 +48,14 @@ def is_main() -> bool:
 def put(tree, shardings):
     """`jax.device_put` that also works when the shardings span several processes: there
     JAX only accepts host data (each process passes the same values), so device arrays go
-    through NumPy first, and PRNG keys through their raw key data."""
+    through NumPy first, and PRNG keys through their raw key data; arrays already placed with
+    that sharding (a restored run state) and tracers are passed to `jax.device_put` as they are."""
     if jax.process_count() == 1:
         return jax.device_put(tree, shardings)
 
     def leaf(x, sharding):
+        if isinstance(x, jax.core.Tracer) or (isinstance(x, jax.Array) and x.sharding == sharding):
+            return jax.device_put(x, sharding)  # traced (e.g. eval_shape), or already in place (restored sharded)
         if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
             data = jax.device_put(np.asarray(jax.random.key_data(x)), sharding)
             return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
+from flax import serialization, struct
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
@@ -70,6 +70,24 @@ def runner_shardings(runner: Runner, mesh: Mesh) -> Runner:
             for f in dataclasses.fields(Runner)
         }
     )
+
+
+def runner_state(runner: Runner) -> dict:
+    """Every field but params and opt_state as nested dicts of arrays, the PRNG key as its raw
+    data: what a checkpoint's run_state holds, so that `--resume` continues bit for bit. Leaves
+    that are not arrays (e.g. a runner of shardings) pass through unchanged."""
+    fields = {f.name: getattr(runner, f.name) for f in dataclasses.fields(Runner) if f.name not in ("params", "opt_state")}
+    key = runner.key
+    if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return serialization.to_state_dict(dict(fields, key=key))
+
+
+def with_runner_state(runner: Runner, state: dict) -> Runner:
+    """`runner` with the fields of a `runner_state` tree put back (`runner` gives the structure and
+    the static fields, e.g. the pool's fixed rows; the key is rewrapped in the default PRNG impl)."""
+    fields = {name: serialization.from_state_dict(getattr(runner, name), value) for name, value in state.items()}
+    return runner.replace(**dict(fields, key=jax.random.wrap_key_data(state["key"])))
 
 
 def make_mesh(num_devices: int | None = None) -> Mesh:
@@ -276,7 +294,7 @@ class PPOFunctions:
         (Hyperparams, default the config's) may be traced, e.g. vmapped over a population.
     rollout(runner, hp=None), learn(runner, traj, advantages, returns, hp=None): its two phases.
     refresh(key, pool) -> (key, pool): fresh layouts into the pool, pure.
-    init_runner(key, params=None, opt_state=None, update=0) -> Runner (host side).
+    init_runner(key, params=None, opt_state=None, update=0) -> Runner (host side); abstract_runner() its shapes.
     run_updates(runner, n) -> (runner, metrics stacked (n,)): `n` updates as one jitted scan.
     refresh_runner(runner) -> runner: the jitted refresh (the host loop calls it after each update;
         kept out of `run_updates` so that the layout generator is compiled once, not per `n`).
@@ -320,6 +338,11 @@ class PPOFunctions:
             recent_return=jnp.zeros(RECENT, jnp.float32), recent_length=jnp.zeros(RECENT, jnp.int32),
             recent_count=jnp.int32(0), update=jnp.int32(update),
         )  # fmt: skip
+
+    def abstract_runner(self) -> Runner:
+        """The runner as ShapeDtypeStructs (traced, no layouts generated): the structure a
+        checkpoint's run state restores into."""
+        return jax.eval_shape(self.init_runner, jax.random.key(0))
 
     def abstract_state(self):
         """(params, opt_state) as ShapeDtypeStructs: the structure a checkpoint restores into."""

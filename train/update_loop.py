@@ -6,6 +6,8 @@ subclass: the CLI flags come from its fields), its `make_update(cfg, mesh)`, the
 CSV and progress line show and its plot. The loop itself is the same: resume or start fresh
 (or from `--init-from` parameters), one jitted call of updates, the pool refresh, CSV rows,
 the progress line with ETA, periodic checkpoints, SIGINT / SIGTERM (train/run_folder.py).
+A checkpoint holds the whole runner, so a resumed run is the uninterrupted one bit for bit
+(docs/DESIGN.md, "What a checkpoint holds").
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from train import checkpoint as ckpt
 from train import cli, distributed
 from train.network import NetworkConfig
 from train.ppo_config import HYPER_FIELDS, PPOConfig, read_hparams
-from train.ppo_update import PPOFunctions, Runner, make_mesh
+from train.ppo_update import PPOFunctions, Runner, make_mesh, runner_state, with_runner_state
 from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
 
 
@@ -79,22 +81,44 @@ def _save(algo: Algorithm, out: Path, cfg: PPOConfig, runner: Runner, wall_s: fl
         jax_version=jax.__version__,
     )  # fmt: skip
     config = {"network": cfg.network.to_dict(), algo.name: cfg.to_dict(), "task": cfg.task}
-    ckpt.save(out / ckpt.CKPT_DIR, update * cfg.batch_size, runner.params, config, meta, opt_state=runner.opt_state)
+    ckpt.save(out / ckpt.CKPT_DIR, update * cfg.batch_size, runner.params, config, meta, opt_state=runner.opt_state,
+              run_state=runner_state(runner))  # fmt: skip
+
+
+def _run_state_like(fns: PPOFunctions, template: Runner):
+    """The run state's ShapeDtypeStructs with the shardings the loop runs it under (env-axis
+    leaves split over the mesh), so a restore puts every shard straight on its device."""
+    shapes = jax.eval_shape(runner_state, template)
+    shardings = runner_state(fns.shardings(template))
+    return jax.tree.map(lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), shapes, shardings)
+
+
+def _resume(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, log) -> tuple[Runner, int, float]:
+    """The runner of the newest valid checkpoint. With its run state (envs, pool, key, episode
+    statistics) the run continues exactly as if never stopped; a checkpoint saved before run
+    states existed restarts the envs on fresh layouts."""
+    params_like, opt_like = fns.abstract_state()
+    template = fns.abstract_runner()
+    restored = ckpt.load(folder.resume_step(), params_like=params_like, opt_state_like=opt_like,
+                         run_state_like=_run_state_like(fns, template))  # fmt: skip
+    start_update, wall0 = int(restored.meta["update"]), float(restored.meta.get("wall_s", 0.0))
+    folder.cut_csv("curve.csv", "env_steps", int(restored.meta["env_steps"]))
+    if restored.run_state is not None:
+        runner = with_runner_state(template, restored.run_state).replace(params=restored.params, opt_state=restored.opt_state)
+    else:
+        log(f"[{cfg.task}] {restored.path} holds no run state (saved before exact resume): the envs restart on fresh layouts")
+        key = jax.random.wrap_key_data(jnp.asarray(restored.meta["key"], jnp.uint32))
+        runner = fns.init_runner(jax.random.fold_in(key, start_update), restored.params, restored.opt_state, start_update)
+        runner = runner.replace(key=key)
+    log(f"[{cfg.task}] resumed from {restored.path} at update {start_update} ({restored.meta['env_steps']:,} env steps)")
+    return runner, start_update, wall0
 
 
 def _start(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, resume: bool, init_from, log):
     """-> (runner, first update, wall seconds before this call): restored, fine-tuned or fresh."""
     key = jax.random.key(cfg.seed)
     if resume:
-        params_like, opt_like = fns.abstract_state()
-        restored = ckpt.load(folder.resume_step(), params_like=params_like, opt_state_like=opt_like)
-        start_update, wall0 = int(restored.meta["update"]), float(restored.meta.get("wall_s", 0.0))
-        key = jax.random.wrap_key_data(jnp.asarray(restored.meta["key"], jnp.uint32))
-        # the envs restart on fresh layouts (episodes in flight are not saved: small checkpoints)
-        runner = fns.init_runner(jax.random.fold_in(key, start_update), restored.params, restored.opt_state, start_update)
-        folder.cut_csv("curve.csv", "env_steps", int(restored.meta["env_steps"]))
-        log(f"[{cfg.task}] resumed from {restored.path} at update {start_update} ({restored.meta['env_steps']:,} env steps)")
-        return runner.replace(key=key), start_update, wall0
+        return _resume(cfg, fns, folder, log)
     folder.start_fresh(csv_names=("curve.csv",))
     params = None
     if init_from is not None:
