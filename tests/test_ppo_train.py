@@ -1,9 +1,10 @@
 """PPO end to end on a tiny budget: it learns goto_goal in a 1-room world clearly above a random
 policy on the same eval episodes; the run writes its curve, plot and checkpoint; an
-interrupted run resumes and its step count continues; the evaluate CLI reads the checkpoint.
+interrupted run resumes and its step count continues, bit for bit as if never stopped; the
+evaluate CLI reads the checkpoint.
 
-One short run (module fixture, ~100k env steps) serves every test here, and the resumed run
-reuses its compiled update (same config, same process).
+One short run (module fixture, ~100k env steps) serves most tests here; the resumed runs and
+the exact-resume runs reuse its compiled update (same config, same process).
 """
 
 from __future__ import annotations
@@ -16,13 +17,15 @@ import signal
 
 import jax
 import numpy as np
+import optax
 import pytest
 
 import jaxgrid
 from train import checkpoint as ckpt
 from train import evaluate as ev
 from train.network import init_params
-from train.ppo import PPO, PPOConfig, TrainingDiverged, train
+from train.ppo import PPO, PPOConfig, TrainingDiverged, learning_rate, make_mesh, make_update, train
+from train.ppo_update import runner_state
 from train.update_loop import _check_finite
 
 TINY = PPOConfig(
@@ -153,6 +156,96 @@ def test_sigterm_stops_after_the_update_with_a_checkpoint(run, tmp_path):
     assert any("SIGTERM" in line for line in lines), lines
     assert ckpt.load(copy).meta["update"] == start + 1
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is put back
+
+
+# --- exact resume: stopped at CUT, resumed for MORE updates == MORE + CUT updates in one go ---------
+
+CUT, MORE = 4, 2
+RUN_COLUMNS = set(PPO.columns) - {"wall_s", "steps_per_s"}  # the host's timings differ between runs
+
+
+@pytest.fixture(scope="module")
+def cut_runs(tmp_path_factory):
+    """(uninterrupted run, the run stopped at CUT and resumed, a copy of it at CUT, the resume's log)."""
+    root = tmp_path_factory.mktemp("exact")
+    train(TINY, root / "straight", stop_after_updates=CUT + MORE, log=lambda s: None)
+    train(TINY, root / "cut", stop_after_updates=CUT, log=lambda s: None)
+    shutil.copytree(root / "cut", root / "at_cut")
+    lines = []
+    train(TINY, root / "cut", resume=True, stop_after_updates=MORE, log=lines.append, log_seconds=0.0)
+    return root / "straight", root / "cut", root / "at_cut", lines
+
+
+def full_state(run_dir):
+    fns = make_update(TINY, make_mesh())
+    params_like, opt_like = fns.abstract_state()
+    template = fns.abstract_runner()
+    return ckpt.load(run_dir, params_like=params_like, opt_state_like=opt_like,
+                     run_state_like=jax.eval_shape(runner_state, template))  # fmt: skip
+
+
+def curve_rows(run_dir):
+    with open(run_dir / "curve.csv") as f:
+        return [{k: v for k, v in r.items() if k in RUN_COLUMNS} for r in csv.DictReader(f)]
+
+
+def assert_same_tree(a, b):
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def schedule_counts(opt_state):
+    return [int(c) for _, c in optax.tree_utils.tree_get_all_with_path(opt_state, "count")]
+
+
+@pytest.mark.slow
+def test_a_resumed_run_equals_the_uninterrupted_one_bit_for_bit(cut_runs):
+    straight, resumed, _, lines = cut_runs
+    assert any(f"at update {CUT} " in line for line in lines), lines
+    assert not any("fresh layouts" in line for line in lines), lines
+    a, b = full_state(straight), full_state(resumed)
+    assert a.meta["update"] == b.meta["update"] == CUT + MORE
+    assert_same_tree(a.params, b.params)
+    assert_same_tree(a.opt_state, b.opt_state)
+    assert_same_tree(a.run_state, b.run_state)  # envs, pool, key, episode statistics
+    rows_a, rows_b = curve_rows(straight), curve_rows(resumed)
+    assert [int(r["update"]) for r in rows_b] == list(range(1, CUT + MORE + 1))
+    assert rows_b[CUT:] == rows_a[CUT:]  # every loss, return and episode count after the cut, to the last digit
+
+
+@pytest.mark.slow
+def test_the_resumed_run_continues_the_learning_rate_schedule(cut_runs):
+    straight, resumed, at_cut, _ = cut_runs
+    first_resumed = curve_rows(resumed)[CUT]
+    assert int(first_resumed["update"]) == CUT + 1
+    assert first_resumed["lr"] == curve_rows(straight)[CUT]["lr"]
+    assert float(first_resumed["lr"]) < TINY.lr_init  # a schedule restarted at update 0 would log lr_init
+    # the optimiser's own schedule position (Adam's and the schedule's step counts) went on from the cut
+    steps = TINY.num_epochs * TINY.num_minibatches
+    assert schedule_counts(full_state(at_cut).opt_state) == [CUT * steps] * 2
+    assert schedule_counts(full_state(resumed).opt_state) == [(CUT + MORE) * steps] * 2
+    assert float(learning_rate(TINY, CUT, TINY.num_updates)) == pytest.approx(float(first_resumed["lr"]))
+
+
+@pytest.mark.slow
+def test_a_checkpoint_without_run_state_resumes_on_fresh_layouts(cut_runs, tmp_path):
+    straight, _, at_cut, _ = cut_runs
+    old = tmp_path / "old"
+    shutil.copytree(at_cut, old)
+    step_dir = ckpt.latest_step_dir(old)
+    shutil.rmtree(step_dir / "run_state")  # as saved before run states existed
+    ckpt.write_checksums(step_dir)
+    lines = []
+    train(TINY, old, resume=True, stop_after_updates=MORE, log=lines.append)
+    assert sum("holds no run state" in line and "the envs restart on fresh layouts" in line for line in lines) == 1
+    rows_old, rows_straight = curve_rows(old)[CUT:], curve_rows(straight)[CUT:]
+    assert [r["lr"] for r in rows_old] == [r["lr"] for r in rows_straight]  # the schedule still goes on
+    # fresh envs make other episodes, so the exact-resume comparison sees a resume that drops the run state
+    assert rows_old != rows_straight
+    moved = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in zip(jax.tree.leaves(ckpt.load(old).params),
+                                                                      jax.tree.leaves(ckpt.load(straight).params))]
+    assert max(moved) > 0
 
 
 def test_nonfinite_loss_names_the_update():
