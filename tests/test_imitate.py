@@ -33,11 +33,19 @@ def test_config_checks_and_schedule():
     assert imitate.ImitateConfig.from_dict(TINY.to_dict()) == TINY
 
 
-@pytest.mark.slow
-def test_every_step_is_labelled_with_the_oracles_action():
+@pytest.fixture(scope="module")
+def rollout():
+    """One labelled rollout of TINY from fresh envs: (runner before it, traj, returns, stats); compiled once for
+    the tests below (the loss's settings leave the rollout alone)."""
     fns = imitate.make_imitation(TINY)
     runner = fns.init_runner(jax.random.key(0))
     _, traj, returns, stats = jax.jit(fns.rollout)(runner)
+    return runner, traj, returns, stats
+
+
+@pytest.mark.slow
+def test_every_step_is_labelled_with_the_oracles_action(rollout):
+    runner, traj, returns, stats = rollout
     assert traj.label.shape == (TINY.num_steps, TINY.num_envs) and returns.shape == traj.label.shape
     # the first step's observations are the runner's envs: their labels are the oracle's on those states
     np.testing.assert_array_equal(traj.label[0], jax.vmap(oracle_action)(runner.env.env))
@@ -50,10 +58,9 @@ def test_every_step_is_labelled_with_the_oracles_action():
 
 
 @pytest.mark.slow
-def test_loss_is_cross_entropy_to_the_labels():
-    fns = imitate.make_imitation(TINY.replace(label_smoothing=0.0, vf_coef=0.0))
-    runner = fns.init_runner(jax.random.key(1))
-    _, traj, returns, _ = jax.jit(fns.rollout)(runner)
+def test_loss_is_cross_entropy_to_the_labels(rollout):
+    runner, traj, returns, _ = rollout
+    fns = imitate.make_imitation(TINY.replace(label_smoothing=0.0, vf_coef=0.0))  # the loss's setup, not compiled
     obs = jax.tree.map(lambda x: x[0], traj.obs)
     total, aux = imitate._loss(fns.setup, runner.params, (obs, traj.label[0], traj.allowed[0], returns[0]))
     pi, _ = fns.setup.model.apply({"params": runner.params}, obs, fns.setup.mission_table(runner.params))

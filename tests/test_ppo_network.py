@@ -75,9 +75,7 @@ def test_image_encoder_matches_a_native_convolution(net, obs6):
     and the patch-matmul convolution equals XLA's: conv 2x2 -> relu -> maxpool 2 -> conv -> relu -> conv -> relu."""
     model, params = net
     image = obs6.image.at[:, :3].set(obs6.image[:, 3:])  # all four frames non-zero
-    got = jax.jit(lambda p, im: model.apply({"params": p}, im, method=lambda m, im: m.image(im)))(params, image)
 
-    @jax.jit
     def reference(p, image):
         x = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(6, 7, 7, 12).astype(jnp.float32) / 255.0
         for i, name in enumerate(sorted(p)):
@@ -87,19 +85,21 @@ def test_image_encoder_matches_a_native_convolution(net, obs6):
                 x = jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
         return x.reshape(6, -1)
 
-    chex.assert_shape(got, (6, 64))
-    np.testing.assert_allclose(got, reference(params["image"], image), atol=1e-5)
-    # the gradient too (the first layer's hand-written backward on the uint8 image, autodiff above it),
-    # and the same numbers from a float image in [0, 1]
     w = jax.random.normal(jax.random.key(5), (6, 64))
     encode = lambda p, im: model.apply({"params": {**params, "image": p}}, im, method=lambda m, im: m.image(im))  # noqa: E731
-    grads = [
-        jax.jit(jax.grad(lambda p, im: (jnp.tanh(f(p, im)) * w).sum()))(params["image"], image)
-        for f in (encode, reference)
-    ]
+
+    @jax.jit  # one program for every result
+    def check(p, image):
+        grads = [jax.grad(lambda p, im: (jnp.tanh(f(p, im)) * w).sum())(p, image) for f in (encode, reference)]
+        return encode(p, image), reference(p, image), grads, encode(p, image.astype(jnp.float32))
+
+    got, want, grads, float_image = check(params["image"], image)
+    chex.assert_shape(got, (6, 64))
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    # the gradient too (the first layer's hand-written backward on the uint8 image, autodiff above it),
+    # and the same numbers from a float image in [0, 1] (input_scale applies to floats as well)
     for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4)
-    float_image = jax.jit(encode)(params["image"], image.astype(jnp.float32))  # input_scale applies to floats as well
     np.testing.assert_allclose(float_image, got, atol=1e-5)
 
 
@@ -119,9 +119,14 @@ def test_frame_stack_convolution_in_column_blocks(width):
         return jax.lax.conv_general_dilated(x, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
     ours = lambda k: frame_stack_conv2x2(image, k, 1.0 / 255.0)  # noqa: E731
-    np.testing.assert_allclose(ours(kernel), native(kernel), atol=1e-5)
-    grads = [jax.grad(lambda k, f=f: (jnp.tanh(f(k)) * w).sum())(kernel) for f in (ours, native)]
-    np.testing.assert_allclose(grads[0], grads[1], atol=1e-5, rtol=1e-4)
+
+    @jax.jit  # one program for the four results (op by op, each op would compile on its own)
+    def check(k):
+        return [(f(k), jax.grad(lambda k: (jnp.tanh(f(k)) * w).sum())(k)) for f in (ours, native)]
+
+    (y_ours, g_ours), (y_native, g_native) = check(kernel)
+    np.testing.assert_allclose(y_ours, y_native, atol=1e-5)
+    np.testing.assert_allclose(g_ours, g_native, atol=1e-5, rtol=1e-4)
 
 
 @pytest.mark.parametrize("width", [7, 6])
@@ -145,10 +150,15 @@ def test_fused_first_layer_pool_matches_autodiff(width):
         return jax.nn.relu(y)
 
     ours = lambda k, b: frame_stack_conv_pool(image, k, b, 1.0 / 255.0)  # noqa: E731
-    np.testing.assert_allclose(ours(kernel, bias), reference(kernel, bias), atol=1e-6)
     loss = lambda f: lambda k, b: (jnp.tanh(f(k, b)) * w).sum()  # noqa: E731
-    grads = [jax.grad(loss(f), argnums=(0, 1))(kernel, bias) for f in (ours, reference)]
-    for a, b in zip(grads[0], grads[1]):
+
+    @jax.jit
+    def check(k, b):
+        return [(f(k, b), jax.grad(loss(f), argnums=(0, 1))(k, b)) for f in (ours, reference)]
+
+    (y_ours, g_ours), (y_ref, g_ref) = check(kernel, bias)
+    np.testing.assert_allclose(y_ours, y_ref, atol=1e-6)
+    for a, b in zip(g_ours, g_ref):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4)
 
 
@@ -239,8 +249,8 @@ def test_gru_hand_written_gradient_matches_autodiff(shared, groups):
     weight = np.zeros(forest.leaf.shape, np.float32)  # (groups, slots)
     weight[forest.row_group, forest.row_slot] = np.arange(1.0, 1.0 + len(tokens))
     loss = lambda f: lambda *a: (f(*a) ** 3 * weight[..., None]).sum()  # noqa: E731
-    got = jax.grad(loss(forest_gru_recurrence(forest)), argnums=(0, 1, 2))(w_h, b_h, proj)
-    want = jax.grad(loss(lambda *a: _forest_gru_forward(forest, *a)[0]), argnums=(0, 1, 2))(w_h, b_h, proj)
+    fns = (forest_gru_recurrence(forest), lambda *a: _forest_gru_forward(forest, *a)[0])
+    got, want = jax.jit(lambda *a: [jax.grad(loss(f), argnums=(0, 1, 2))(*a) for f in fns])(w_h, b_h, proj)
     for g, w in zip(got, want):
         np.testing.assert_allclose(g, w, atol=1e-5, rtol=1e-5)
 
@@ -250,11 +260,14 @@ def test_gru_over_the_prefix_tree_equals_the_gru_per_sequence():
     x = jax.random.normal(jax.random.key(1), (5, 6))[tokens]  # (4, 4, 6): embedded tokens
     gru = MissionGRU(8)
     p = gru.init(jax.random.key(2), x)["params"]
-    per_sequence = gru.apply({"params": p}, x)
-    np.testing.assert_allclose(gru.apply({"params": p}, x, prefix_forest(tokens)), per_sequence, atol=1e-6)
-    d_tree, d_seq = (
-        jax.grad(lambda p, f=f: (gru.apply({"params": p}, x, f) ** 2).sum())(p) for f in (prefix_forest(tokens), None)
-    )
+
+    @jax.jit
+    def check(p):  # the prefix forest's and the per-sequence GRU, and their gradients
+        return [(gru.apply({"params": p}, x, f), jax.grad(lambda p: (gru.apply({"params": p}, x, f) ** 2).sum())(p))
+                for f in (prefix_forest(tokens), None)]  # fmt: skip
+
+    (by_tree, d_tree), (per_sequence, d_seq) = check(p)
+    np.testing.assert_allclose(by_tree, per_sequence, atol=1e-6)
     for a, b in zip(jax.tree.leaves(d_tree), jax.tree.leaves(d_seq)):
         np.testing.assert_allclose(a, b, atol=1e-5)
 
@@ -273,18 +286,24 @@ def test_prefix_forest_splits_into_padded_groups():
         prefix_forest(tokens[:1], 2)
 
 
-@pytest.mark.parametrize("groups", [2, 4])
-def test_mission_table_in_groups_equals_the_whole(net, groups):
-    """Splitting the GRU into groups (one per device when sharded) changes nothing but the rounding."""
+def _table_and_grad(net, groups: int):
+    """The mission table of all 55 missions with the GRU in `groups` groups, and a loss's gradient through it."""
     model, params = net
     ids = np.arange(jaxgrid.NUM_MISSIONS)
+    table = lambda p: model.apply({"params": p}, ids, groups, method=ActorCritic.mission_table)  # noqa: E731
+    w = jax.random.normal(jax.random.key(7), (jaxgrid.NUM_MISSIONS, 128))
+    return jax.jit(lambda: (table(params), jax.grad(lambda p: (jnp.tanh(table(p)) * w).sum())(params)))()
 
-    def table_and_grad(groups):
-        table = lambda p: model.apply({"params": p}, ids, groups, method=ActorCritic.mission_table)  # noqa: E731
-        w = jax.random.normal(jax.random.key(7), (jaxgrid.NUM_MISSIONS, 128))
-        return table(params), jax.grad(lambda p: (jnp.tanh(table(p)) * w).sum())(params)
 
-    (t1, g1), (tg, gg) = jax.jit(lambda: table_and_grad(1))(), jax.jit(lambda: table_and_grad(groups))()
+@pytest.fixture(scope="module")
+def whole_table(net):
+    return _table_and_grad(net, 1)  # compiled once for every group count below
+
+
+@pytest.mark.parametrize("groups", [2, 4])
+def test_mission_table_in_groups_equals_the_whole(net, whole_table, groups):
+    """Splitting the GRU into groups (one per device when sharded) changes nothing but the rounding."""
+    (t1, g1), (tg, gg) = whole_table, _table_and_grad(net, groups)
     np.testing.assert_allclose(tg, t1, atol=1e-6)
     for a, b in zip(jax.tree.leaves(gg), jax.tree.leaves(g1)):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
