@@ -269,8 +269,9 @@ def killed(tmp_path_factory):
             s = run.search
             saved.update(update=update, wall_s=wall_s, hps=s.hp_host(), scores=s.scores.copy(),
                          start_scores=s.start_scores.copy(), history=copy.deepcopy(s.history),
-                         key=np.asarray(jax.random.key_data(s.key)),
-                         params=distributed.fetch(run.runners.params))  # fmt: skip
+                         key=np.asarray(jax.random.key_data(s.key)), rng=copy.deepcopy(s.rng.bit_generator.state),
+                         params=distributed.fetch(run.runners.params),
+                         recent=distributed.fetch((run.runners.recent_return, run.runners.recent_count)))  # fmt: skip
             real_save(run, update, wall_s)
 
     with pytest.MonkeyPatch.context() as mp:
@@ -352,8 +353,12 @@ def test_resume_restores_the_saved_search_state_and_cuts_the_later_curve_rows(ki
         assert np.array_equal(s.scores, saved["scores"]) and np.array_equal(s.start_scores, saved["start_scores"])
         assert s.history == saved["history"] and len(s.history) == 8
         assert np.array_equal(np.asarray(jax.random.key_data(s.key)), saved["key"])
-        # PB2's numpy generator is not saved: a resumed run draws from its own stream, seeded by (seed, update)
-        assert s.rng.bit_generator.state == np.random.default_rng([TINY.seed, u]).bit_generator.state
+        # PB2's numpy generator and every agent's recent episodes are as saved, not re-seeded or emptied
+        assert s.rng.bit_generator.state == saved["rng"]
+        assert s.rng.bit_generator.state != np.random.default_rng([TINY.seed, u]).bit_generator.state
+        for got, want in zip(distributed.fetch((run.runners.recent_return, run.runners.recent_count)), saved["recent"]):
+            assert np.array_equal(got, want)
+        assert int(np.asarray(saved["recent"][1]).min()) > 0  # the buffers were not empty: the check can fail
         restored = jax.tree.leaves(distributed.fetch(run.runners.params))
         for leaf, before in zip(restored, jax.tree.leaves(saved["params"]), strict=True):
             assert np.array_equal(leaf, before)  # agents 0-3: 2 2 2 3, not a fresh 0 1 2 3
@@ -372,3 +377,19 @@ def test_resume_keeps_the_population_rows_up_to_the_checkpoint(killed, tmp_path,
     kept = (run.folder.out / "population.csv").read_text().splitlines()
     assert kept == killed.lines["population.csv"][: 1 + 3 * CFG.population]  # rounds 0, 2, 4; not 6
     assert not [line for line in lines if "warning" in line], lines
+
+
+def test_a_resumed_run_logs_what_the_uninterrupted_run_logged(killed, tmp_path, monkeypatch):
+    """Resumed at the checkpoint and run to the end, the population's rounds (scores, donors, PB2's picks) and
+    curve are the killed run's, which logged every update: the resume is exact."""
+    _script(monkeypatch)
+    out = tmp_path / "run"
+    shutil.copytree(killed.out, out)
+    pbt.train_population(CFG, out, resume=True, ckpt_minutes=0.0, log=lambda *_: None)
+    assert (out / "population.csv").read_text().splitlines() == killed.lines["population.csv"]
+
+    def timeless(lines):  # wall-clock columns differ between any two runs
+        rows = _rows(lines)
+        return [{k: v for k, v in r.items() if k not in ("wall_s", "steps_per_s")} for r in rows]
+
+    assert timeless((out / "curve.csv").read_text().splitlines()) == timeless(killed.lines["curve.csv"])

@@ -47,7 +47,7 @@ from train.pbt_search import (  # noqa: F401  (re-exported: the search's names a
     initial_hparams, pb2_propose, perturb, sample_hparams, select_donors,
 )  # fmt: skip
 from train.ppo_config import HYPER_FIELDS, Hyperparams, PPOConfig
-from train.ppo_update import RECENT, Runner, make_mesh, make_update
+from train.ppo_update import RECENT, Runner, make_mesh, make_update, runner_state, with_runner_state
 from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
 
 
@@ -123,6 +123,13 @@ class Population:
         ]
         stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *agents)
         return distributed.put(stacked, self.agent_axis)
+
+    def run_state_like(self):
+        """The stacked runners' run state (`runner_state`) as ShapeDtypeStructs split over the agent
+        mesh: what a checkpoint's run_state restores into (traced, no layouts generated)."""
+        template = jax.eval_shape(self.init_runners, jax.random.key(0))
+        shapes = jax.eval_shape(runner_state, template)
+        return template, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self.agent_axis), shapes)
 
     def abstract_state(self):
         params, opt_state = self.fns.abstract_state()
@@ -201,7 +208,16 @@ class Search:
     def meta(self, update: int, wall_s: float) -> dict:
         return dict(update=update, wall_s=wall_s, key=np.asarray(jax.random.key_data(self.key)).tolist(),
                     hparams={n: v.tolist() for n, v in self.hp_host().items()},
-                    start_scores=self.start_scores.tolist(), scores=self.scores.tolist(), history=self.history)
+                    start_scores=self.start_scores.tolist(), scores=self.scores.tolist(), history=self.history,
+                    rng_state=self.rng.bit_generator.state)  # fmt: skip
+
+
+def restored_rng(meta: dict, seed: int, update: int) -> np.random.Generator:
+    """PB2's generator as saved; a checkpoint from before it was saved re-seeds from (seed, update)."""
+    rng = np.random.default_rng([seed, update])
+    if "rng_state" in meta:
+        rng.bit_generator.state = meta["rng_state"]
+    return rng
 
 
 class PopulationRun:
@@ -229,14 +245,23 @@ class PopulationRun:
         key = jax.random.key(cfg.ppo.seed)
         if resume:
             params_like, opt_like = self.pop.abstract_state()
-            restored = ckpt.load(self.folder.resume_step(), params_like=params_like, opt_state_like=opt_like)
+            template, run_like = self.pop.run_state_like()
+            restored = ckpt.load(self.folder.resume_step(), params_like=params_like, opt_state_like=opt_like,
+                                 run_state_like=run_like)  # fmt: skip
             meta, update = restored.meta, int(restored.meta["update"])
             key = jax.random.wrap_key_data(jnp.asarray(meta["key"], jnp.uint32))
             hps = Hyperparams(**{name: jnp.asarray(meta["hparams"][name], _dtype(name)) for name in HYPER_FIELDS})
             self.search = Search(distributed.put(hps, self.pop.agent_axis), np.asarray(meta["scores"]),
                                  np.asarray(meta["start_scores"]), meta["history"], key,
-                                 np.random.default_rng([cfg.ppo.seed, update]))  # fmt: skip
-            self.runners = self.pop.init_runners(jax.random.fold_in(key, update), restored.params, restored.opt_state, update)
+                                 restored_rng(meta, cfg.ppo.seed, update))  # fmt: skip
+            if restored.run_state is not None:  # envs, pools, keys and episode buffers as saved: the run goes on exactly
+                runners = with_runner_state(template, restored.run_state)
+                runners = runners.replace(params=restored.params, opt_state=restored.opt_state)
+                self.runners = distributed.put(runners, self.pop.agent_axis)
+            else:
+                self.say(f"{self.tag} {restored.path} holds no run state (saved before exact resume): "
+                         "the envs restart on fresh layouts")  # fmt: skip
+                self.runners = self.pop.init_runners(jax.random.fold_in(key, update), restored.params, restored.opt_state, update)
             for name in ("curve.csv", "population.csv"):
                 self.folder.cut_csv(name, "update", update)
             self.say(f"{self.tag} resumed from {restored.path} at update {update}")
@@ -260,7 +285,8 @@ class PopulationRun:
         cfg = self.cfg
         config = dict(network=cfg.ppo.network.to_dict(), ppo=cfg.ppo.to_dict(), pbt=cfg.to_dict(), task=cfg.ppo.task)
         ckpt.save(self.folder.out / ckpt.CKPT_DIR, update * cfg.ppo.batch_size * cfg.population, self.runners.params,
-                  config, self.search.meta(update, wall_s), opt_state=self.runners.opt_state)  # fmt: skip
+                  config, self.search.meta(update, wall_s), opt_state=self.runners.opt_state,
+                  run_state=runner_state(self.runners))  # fmt: skip
 
     def step(self, loop: HostLoop):
         """One update of every agent, its scores and CSV row, and the exploit/explore round when one is due."""
