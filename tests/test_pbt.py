@@ -132,16 +132,22 @@ def test_bad_population_settings_give_clear_errors():
 
 TINY = dict(task="goto_goal", room_counts=(1,), num_envs=8, num_steps=8, num_epochs=1, num_minibatches=2,
             pool_size=32, pool_refresh=16, total_steps=8 * 8 * 6, seed=5)  # fmt: skip
+# a tiny network: what these tests check (devices, processes) does not depend on its size, and compiling the
+# full one took most of their time
+TINY_NET = dict(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
+TINY_NET_FLAGS = ["--network-conv-features", "4,4,4", "--network-direction-features", "4", "--network-embed-dim", "4",
+                  "--network-gru-features", "8", "--network-hidden", "16"]  # fmt: skip
 
 EQUALITY = textwrap.dedent(
     f"""
     import json, tempfile
     import jax, numpy as np
     from train import pbt
+    from train.network import NetworkConfig
     from train.ppo import PPOConfig
 
     assert len(jax.devices()) == 2, jax.devices()
-    cfg = pbt.PBTConfig(PPOConfig(**{TINY!r}), population=2, interval=3)
+    cfg = pbt.PBTConfig(PPOConfig(**{TINY!r}, network=NetworkConfig(**{TINY_NET!r})), population=2, interval=3)
     out = {{}}
     for devices in (1, 2):
         with tempfile.TemporaryDirectory() as d:
@@ -189,7 +195,7 @@ def test_two_process_distributed_launch_completes_a_tiny_run(tmp_path):
     args = [sys.executable, "train/pbt.py", "--task", "goto_goal", "--rooms", "1", "--population", "2",
             "--num-envs", "8", "--num-steps", "8", "--epochs", "1", "--minibatches", "2", "--pool-size", "32",
             "--steps", str(2 * 8 * 8 * 4), "--interval", "2", "--out", str(tmp_path / "run"),
-            "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]  # fmt: skip
+            "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", *TINY_NET_FLAGS]  # fmt: skip
     env = _env(XLA_FLAGS=FAST_XLA)
     procs = [subprocess.Popen(args + ["--process-id", str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for i in range(2)]  # fmt: skip

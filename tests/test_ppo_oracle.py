@@ -101,28 +101,39 @@ def test_oracle_solves_generated_complex_layouts():
 
 
 @pytest.mark.slow
-def test_early_stopped_distances_give_the_fixed_points_action():
-    """The oracle stops its distance sweeps once the agent's three successor values are exact; on
+def test_early_stopped_sweeps_give_the_fixed_points_action_and_shortest_set():
+    """The oracle stops its distance sweeps once the agent's three successor values are exact. On
     states along random-ish walks (the oracle's path with a third of the actions random) in the
-    subtask and complex worlds, every action equals the one from the sweeps' fixed point."""
+    subtask and complex worlds: its action equals the one from the sweeps' fixed point, the set of
+    equally short actions from early-stopped sweeps equals the fixed point's, and the oracle's
+    action is always in the set. (One walk and one compiled program serve all three checks.)"""
     import jax.numpy as jnp
 
-    from train.oracle import oracle_action
+    from train.oracle import oracle_action, optimal_actions
 
-    early = jax.jit(jax.vmap(oracle_action))
-    full = jax.jit(jax.vmap(lambda s: oracle_action(s, early_stop=False)))
+    @jax.jit
+    @jax.vmap
+    def decide(s):
+        return (oracle_action(s), oracle_action(s, early_stop=False), optimal_actions(s),
+                optimal_actions(s, early_stop=False))  # fmt: skip
+
     step = jax.jit(jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None)))
+    ties = 0
     for task, seed in (("all", 0), ("complex", 1)):
         params = jaxgrid.params_for_task(task)
         states, _ = eval_layouts(params, jax.random.split(jax.random.key(seed), 128))
         key = jax.random.key(seed)
         for t in range(40):
-            a_early, a_full = early(states), full(states)
+            a_early, a_full, sets, sets_full = (np.asarray(x) for x in decide(states))
             np.testing.assert_array_equal(a_early, a_full, err_msg=f"{task} step {t}")
+            np.testing.assert_array_equal(sets, sets_full, err_msg=f"{task} step {t}")
+            assert sets[np.arange(len(a_early)), a_early].all(), f"{task} step {t}"
+            ties += int((sets.sum(-1) > 1).sum())
             key, k_act, k_mix = jax.random.split(key, 3)
             random = jax.random.randint(k_act, a_full.shape, 0, jaxgrid.NUM_ACTIONS)
             action = jnp.where(jax.random.uniform(k_mix, a_full.shape) < 0.3, random, a_full).astype(jnp.int32)
             states = step(None, states, action, params)[0]
+    assert ties > 0  # the walks do meet ties, so the set is more than the oracle's action
 
 
 def test_optimal_actions_hand_built_ties():
@@ -137,33 +148,3 @@ def test_optimal_actions_hand_built_ties():
     got = {name: set(np.flatnonzero(jax.jit(optimal_actions)(s))) for name, s in (("behind", behind), ("facing", facing), ("door", door))}
     assert got == {"behind": {LEFT, RIGHT}, "facing": {DONE}, "door": {TOGGLE}}, got
     assert FORWARD not in got["behind"]
-
-
-@pytest.mark.slow
-def test_optimal_actions_hold_the_oracles_action_and_match_the_fixed_point():
-    """Along walks in the subtask and complex worlds: the oracle's action is always in the set, the
-    set from early-stopped sweeps equals the fixed point's, and every move in it is as short as the
-    oracle's (one step later the oracle's remaining distance, taken from either, is the same)."""
-    import jax.numpy as jnp
-
-    from train.oracle import oracle_action, optimal_actions
-
-    early = jax.jit(jax.vmap(optimal_actions))
-    full = jax.jit(jax.vmap(lambda s: optimal_actions(s, early_stop=False)))
-    act = jax.jit(jax.vmap(oracle_action))
-    step = jax.jit(jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None)))
-    ties = 0
-    for task, seed in (("all", 2), ("complex", 3)):
-        params = jaxgrid.params_for_task(task)
-        states, _ = eval_layouts(params, jax.random.split(jax.random.key(seed), 128))
-        key = jax.random.key(seed)
-        for t in range(30):
-            sets, oracle = np.asarray(early(states)), np.asarray(act(states))
-            np.testing.assert_array_equal(sets, np.asarray(full(states)), err_msg=f"{task} step {t}")
-            assert sets[np.arange(len(oracle)), oracle].all(), f"{task} step {t}"
-            ties += int((sets.sum(-1) > 1).sum())
-            key, k_act, k_mix = jax.random.split(key, 3)
-            random = jax.random.randint(k_act, oracle.shape, 0, jaxgrid.NUM_ACTIONS)
-            action = jnp.where(jax.random.uniform(k_mix, oracle.shape) < 0.3, random, oracle).astype(jnp.int32)
-            states = step(None, states, action, params)[0]
-    assert ties > 0  # the walks do meet ties, so the set is more than the oracle's action

@@ -20,12 +20,15 @@ SCRIPT = textwrap.dedent(
     """
     import json, sys
     import jax, numpy as np
+    from train.network import NetworkConfig
     from train.ppo import PPOConfig, make_mesh, make_update
 
     assert len(jax.devices()) == 2, jax.devices()
-    # toggle: 12 missions, so the mission GRU runs in one group of them per device
+    # toggle: 12 missions, so the mission GRU runs in one group of them per device; a tiny network (the
+    # sharding does not depend on the layer sizes, the compile time does)
+    net = NetworkConfig(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
     cfg = PPOConfig(task="toggle", room_counts=(1,), num_envs=64, num_steps=8, num_minibatches=2,
-                    pool_size=128, pool_refresh=16, seed=3)
+                    pool_size=128, pool_refresh=16, seed=3, network=net)
     one, two = make_update(cfg, make_mesh(1)), make_update(cfg, make_mesh(2))
     # the pool is filled by the jitted refresh, whose layout generation is split over the mesh
     pools = [jax.device_get(fns.init_runner(jax.random.key(0)).pool) for fns in (one, two)]
