@@ -4,7 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 PYTHON="${PYTHON:-python3}"
-EXTRAS="${EXTRAS:-train,pbt,planner,hub,bench,gym,sb3,tb,dev}"
+EXTRAS="${EXTRAS:-train,pbt,planner,finetune,hub,bench,gym,sb3,tb,dev}"
 if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
