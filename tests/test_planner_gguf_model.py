@@ -97,3 +97,38 @@ def test_hparams_read_from_metadata(model):
 def test_jax_logits_match_llama_cpp(model):
     ours = np.asarray(model["run"](model["params"], zero_lora(model), np.array([model["tokens"]]))[0])
     assert_close(ours, llama_logits(model["path"], model["tokens"]))
+
+
+def test_written_lora_adapter_loads_in_llama_cpp_and_matches_jax(model, tmp_path):
+    import jax
+
+    from planner import gguf_model as gm
+
+    hp, spec = model["hp"], model["spec"]
+    lora = zero_lora(model)
+    keys = iter(jax.random.split(jax.random.key(1), 2 * len(lora)))
+    # A nonzero B large enough to move the logits by several units (alpha / rank = 2).
+    lora = {t: {"a": p["a"], "b": 0.4 * jax.random.normal(next(keys), p["b"].shape)} for t, p in lora.items()}
+    path = gm.write_lora_adapter(tmp_path / "adapter.gguf", hp, spec, lora, dtype="f16")
+    # JAX runs the values the file holds (f16-rounded), read back through the reader.
+    read_spec, read = gm.read_lora_adapter(path, hp)
+    assert read_spec == spec
+    for target in spec.targets:
+        for part in ("a", "b"):
+            assert read[target][part].shape == lora[target][part].shape
+            np.testing.assert_allclose(read[target][part], np.asarray(lora[target][part]), rtol=1e-3, atol=1e-4)
+    tokens = np.array([model["tokens"]])
+    ours = np.asarray(model["run"](model["params"], read, tokens)[0])
+    base = np.asarray(model["run"](model["params"], zero_lora(model), tokens)[0])
+    ref = llama_logits(model["path"], model["tokens"], lora_path=str(path))
+    assert np.abs(ref - base).max() > 3 * MAX_ABS_DIFF  # the adapter changes llama.cpp's output well beyond the tolerance
+    assert_close(ours, ref)
+
+
+def test_lora_spec_refuses_unknown_targets_and_too_many_layers(model):
+    from planner import gguf_model as gm
+
+    with pytest.raises(ValueError, match="targets"):
+        gm.LoraSpec(targets=("q", "proj"))
+    with pytest.raises(ValueError, match="30"):
+        gm.lora_start(model["hp"], gm.LoraSpec(n_layers=31))
