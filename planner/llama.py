@@ -98,6 +98,19 @@ def render_chat(template: str, messages: list[dict], add_generation_prompt: bool
     )
 
 
+def chat_tokens(llm, messages: list[dict], thinking: bool = False) -> list[int]:
+    """The token ids of a chat ending in the assistant's turn, rendered with the model's own template and
+    tokenized by llama.cpp (`llm`: a `Llama`, `vocab_only` is enough). The planner's prompts and the
+    fine-tuning data (train/finetune_planner.py) both go through here, so their tokens are the same."""
+    template = llm.metadata.get("tokenizer.chat_template") or CHATML
+
+    def text(token: int) -> str:
+        return "" if token < 0 else llm.detokenize([token], special=True).decode("utf-8", errors="ignore")
+
+    rendered = render_chat(template, messages, True, thinking, text(llm.token_bos()), text(llm.token_eos()))
+    return llm.tokenize(rendered.encode("utf-8"), add_bos=True, special=True)
+
+
 @contextlib.contextmanager
 def quiet_native_stderr(enabled: bool):
     """Silence what llama.cpp's C code writes to fd 2 (it ignores verbose=False for some lines)."""
@@ -174,7 +187,7 @@ class LlamaCppPlanner:
         return render_chat(self.template, messages, True, thinking, self._bos, self._eos)
 
     def tokens(self, messages: list[dict]) -> list[int]:
-        return self.llm.tokenize(self.render(messages).encode("utf-8"), add_bos=True, special=True)
+        return chat_tokens(self.llm, messages, self.config.thinking and self.config.decode.mode == "free")
 
     def warm_up(self) -> None:
         """Evaluate the shared prompt prefix once (the common start of any two plan prompts)."""

@@ -115,6 +115,19 @@ def plan_messages(scene_text_: str, system: str = SYSTEM_PROMPT, shots=EXAMPLES)
     return prefix_messages(system, shots) + [{"role": "user", "content": model_scene(scene_text_)}]
 
 
+# The compact prompt: the plan instruction and the scene, nothing else. The LoRA adapter
+# (train/finetune_planner.py) is trained on exactly these messages, so it is the prompt the
+# backend sends whenever an adapter is loaded; no examples are needed, and a plan's prompt is
+# about 60-170 tokens instead of ~1,500.
+COMPACT_PROMPT_VERSION = "c1"
+COMPACT_SYSTEM = "Write the shortest plan for the robot as numbered steps."
+
+
+def compact_messages(scene_text_: str) -> list[dict]:
+    """The chat of the compact prompt (system instruction + scene), for a fine-tuned model."""
+    return [{"role": "system", "content": COMPACT_SYSTEM}, {"role": "user", "content": model_scene(scene_text_)}]
+
+
 def repair_message(result: VerifyResult) -> dict:
     """The back-prompt after an invalid plan: the verifier's first failure, in words."""
     return {"role": "user", "content": f"That plan is wrong: {result.message()}. Write the whole corrected plan."}

@@ -1,0 +1,85 @@
+"""train/finetune_planner.py: batches score exactly the plan tokens, the prompt is the backend's, the CLI refuses bad input.
+
+The model-free parts run everywhere; the tokenizer tests skip without llama-cpp-python or the embedded model.
+"""
+
+import numpy as np
+import pytest
+
+from train import finetune_planner as ft
+from planner_llama_helpers import embedded_model_or_skip
+
+
+def test_pad_batch_scores_only_the_answer_tokens_at_the_positions_that_predict_them():
+    a = ft.Encoded(prompt=(5, 6, 7), answer=(8, 9, 2), steps=1)
+    b = ft.Encoded(prompt=tuple(range(10, 50)), answer=tuple(range(60, 80)), steps=3)
+    batch = ft.pad_batch([a, b], batch_size=3)
+    assert batch["tokens"].shape == (3, 64) and batch["where"].shape == (3, 32)  # 60 -> 64, 20 -> 32
+    for row, e in enumerate((a, b)):
+        n = len(e.answer)
+        seq = batch["tokens"][row]
+        # the logits at where[i] predict target[i], which is the token right after it
+        np.testing.assert_array_equal(seq[batch["where"][row, :n] + 1], e.answer)
+        np.testing.assert_array_equal(batch["target"][row, :n], e.answer)
+        assert batch["mask"][row, :n].all() and not batch["mask"][row, n:].any()
+        assert (seq[len(e.prompt) + n :] == 0).all()
+    assert not batch["mask"][2].any()  # the filler row of a short batch counts for nothing
+
+
+def test_length_sorted_keeps_every_example_once_and_groups_similar_lengths():
+    lengths = np.random.default_rng(0).integers(50, 250, 100)
+    batches = ft.epoch_batches(100, 8, seed=3, epoch=0)
+    sorted_batches = ft.length_sorted(batches, lengths, 8)
+    assert sorted(np.concatenate(sorted_batches)) == list(range(100))
+    spread = lambda bs: np.mean([np.ptp(lengths[b]) for b in bs])  # noqa: E731
+    assert spread(sorted_batches) < spread(batches) / 3
+    assert [b.tolist() for b in ft.epoch_batches(100, 8, 3, 0)] == [b.tolist() for b in batches]  # a function of the seed
+    assert ft.epoch_batches(100, 8, 3, 1)[0].tolist() != batches[0].tolist()  # each epoch reshuffles
+
+
+def test_config_refuses_bad_values():
+    with pytest.raises(ValueError, match="targets"):
+        ft.FinetuneConfig(lora_targets="q,proj")
+    with pytest.raises(ValueError, match="benchmark"):
+        ft.FinetuneConfig(seed=0)
+    with pytest.raises(ValueError, match="one_step_share"):
+        ft.FinetuneConfig(one_step_share=1.5)
+    assert ft.FinetuneConfig(examples=20, batch_size=8, epochs=2).steps == 6
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--lora-targets", "q,nope"], "targets"),
+        (["--seed", "0"], "benchmark"),
+        (["--steps", "0"], "--steps"),
+        (["--base", "/nonexistent.gguf"], "does not exist"),
+    ],
+)
+def test_cli_errors_are_one_line_and_exit_2(argv, message, tmp_path, capsys):
+    assert ft.main(argv + ["--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
+def test_cli_resume_without_a_run_exits_2(tmp_path, capsys):
+    assert ft.main(["--out", str(tmp_path / "none"), "--resume"]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
+
+
+def test_training_prompt_is_the_backends_compact_prompt():
+    path = embedded_model_or_skip()
+    from planner import gguf_model as gm
+    from planner.llama import chat_tokens
+    from planner.paper import paper_scenes
+    from planner.prompt import COMPACT_SYSTEM, compact_messages
+
+    tok = gm.tokenizer(path)
+    scene = paper_scenes()[12]
+    e = ft.encode(tok, scene.text, scene.expected)
+    assert list(e.prompt) == chat_tokens(tok, compact_messages(scene.text))
+    text = tok.detokenize(list(e.prompt), special=True).decode()
+    assert text.startswith(f"<|im_start|>system\n{COMPACT_SYSTEM}<|im_end|>") and text.endswith("<|im_start|>assistant\n")
+    assert "mission: go to goal" in text  # the scene as the model sees it: lower-cased
+    assert e.answer[-1] == tok.token_eos() and e.steps == len(scene.expected)
+    assert tok.detokenize(list(e.answer[:-1])).decode() == "\n".join(f"{i}. {s}" for i, s in enumerate(scene.expected, 1))
