@@ -1,6 +1,6 @@
 """Command line: plan one scene.
 
-    python -m planner --scene-file FILE|- [--model PATH|NAME] [--mode free|grammar|verified|symbolic] [--json]
+    python -m planner --scene-file FILE|- [--model PATH|NAME] [--adapter PATH|none] [--mode free|grammar|verified|symbolic] [--json]
 
 Prints the plan (one subtask a line) or, with --json, one JSON record. Exit status:
 0 a plan, 1 no valid plan, 2 unusable input (malformed scene, unreadable scene file or
@@ -32,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m planner", description="Plan a scene described in the SPEC Part B 2 text format.")
     parser.add_argument("--scene-file", required=True, help="scene text file, or - for stdin")
     parser.add_argument("--model", default=None, help="GGUF file path, hf:OWNER/REPO/FILE.gguf (the hub extra), or 'smollm2' for the embedded model (default)")
+    parser.add_argument("--adapter", default=None, metavar="PATH|none",
+                        help="GGUF LoRA adapter for the llama.cpp model; default: the committed planner adapter with the embedded model, "
+                             "none with any other; 'none' runs the base model (with the few-shot prompt)")
     parser.add_argument("--mode", default="verified", choices=MODES + ("symbolic",))
     parser.add_argument("--grammar-steps", default="valid", choices=GRAMMAR_STEPS, help="what a grammar allows before the mission")
     parser.add_argument("--repairs", type=int, default=2, help="back-prompts after an invalid plan (verified mode)")
@@ -70,6 +73,8 @@ def make_planner(args):
     if args.threads < 1:
         raise UsageError("--threads must be at least 1")
     steps = args.grammar_steps
+    if args.ollama and args.adapter is not None:
+        raise UsageError("--adapter is for the llama.cpp backend; Ollama models carry their own adapters")
     if args.ollama:
         from planner.ollama import OllamaPlanner
 
@@ -87,7 +92,7 @@ def make_planner(args):
     except ValueError as err:
         raise UsageError(str(err)) from None
     max_tokens = args.max_tokens or (2048 if args.thinking else 200)
-    config = LlamaConfig(model=args.model, n_threads=args.threads, thinking=args.thinking, decoder=args.decoder,
+    config = LlamaConfig(model=args.model, adapter=args.adapter, n_threads=args.threads, thinking=args.thinking, decoder=args.decoder,
                          max_tokens=max_tokens, decode=decode)
     cache = None if args.no_cache else PlanCache(args.cache_dir)
     if cache is not None and (why := cache.unwritable()) is not None:

@@ -82,13 +82,14 @@ def grammar_for(scene_text: str, config: DecodeConfig) -> str | None:
     return None if language is None else to_gbnf(language)
 
 
-def decode(generate: Generate, scene_text: str, config: DecodeConfig) -> PlanResult:
-    """A plan for `scene_text` from `generate` under `config` (never raises for a bad answer)."""
+def decode(generate: Generate, scene_text: str, config: DecodeConfig, prompt: Callable[[str], list] = plan_messages) -> PlanResult:
+    """A plan for `scene_text` from `generate` under `config` (never raises for a bad answer). `prompt` builds
+    the first chat (the few-shot prompt; a fine-tuned model's `planner.prompt.compact_messages`)."""
     start = time.perf_counter()
     scene = parse_scene(scene_text)
     language = language_for(scene_text, config)
     best = shortest_plan(scene) if config.mode == "verified" and config.shortest else None
-    messages = plan_messages(scene_text)
+    messages = prompt(scene_text)
     failures, tokens, raw, backend_error, decisions = [], 0, "", None, 0
     attempts = 1 + (config.repairs if config.mode == "verified" else 0)
     for attempt in range(attempts):

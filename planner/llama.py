@@ -15,6 +15,10 @@ Why each choice:
   ("gbnf", the default), or "choices", which walks the language's token trie and runs
   the model only where the allowed continuations differ (several times faster; a plan
   the language forces costs no model time at all).
+- A LoRA adapter (`adapter`; by default the committed one with the embedded model) is
+  loaded by llama.cpp with the model, and switches the prompt to the compact one it was
+  trained on (`planner.prompt.compact_messages`): no examples, a few dozen tokens of prompt.
+  The adapter file's hash and the compact prompt's version enter the plan-cache key.
 """
 
 from __future__ import annotations
@@ -35,8 +39,8 @@ from planner.base import BackendError, PlanResult
 from planner.cache import PlanCache, plan_key
 from planner.decoding import DecodeConfig, Generation, decode, grammar_for
 from planner.grammar import GrammarError, PlanLanguage, to_gbnf
-from planner.models import ModelError, file_sha256, resolve_model
-from planner.prompt import PROMPT_VERSION, EXAMPLE_SCENES, plan_messages
+from planner.models import ModelError, file_sha256, resolve_adapter, resolve_model
+from planner.prompt import COMPACT_PROMPT_VERSION, PROMPT_VERSION, EXAMPLE_SCENES, compact_messages, plan_messages
 from planner.scene_io import canonical_text, parse_scene
 
 CHATML = (
@@ -65,6 +69,7 @@ class LlamaConfig:
     thinking: bool = False  # Qwen3: let the model think (free mode only; a grammar forbids it)
     decoder: str = "gbnf"  # constrained decoding by llama.cpp's GBNF sampler, or "choices" (see _generate_choices)
     decode: DecodeConfig = field(default_factory=DecodeConfig)
+    adapter: str | None = None  # a GGUF LoRA adapter path, "none", or None / "default": the committed one (embedded model only)
 
     def __post_init__(self):
         if self.decoder not in ("gbnf", "choices"):
@@ -74,7 +79,7 @@ class LlamaConfig:
 
     def cache_params(self) -> dict:
         params = asdict(self)
-        for name in ("model", "n_threads", "n_batch"):
+        for name in ("model", "adapter", "n_threads", "n_batch"):
             params.pop(name)
         return params
 
@@ -129,14 +134,18 @@ def quiet_native_stderr(enabled: bool):
 
 
 class LlamaCppPlanner:
-    """`Planner` over a GGUF model; loads the model at construction (errors are ModelError)."""
+    """`Planner` over a GGUF model (and LoRA adapter); loads them at construction (errors are ModelError)."""
+
+    adapter_path = None  # the loaded adapter, or None for the base model
+    _adapter_sha: str | None = None
 
     def __init__(self, config: LlamaConfig = LlamaConfig(), cache: PlanCache | None = None, verbose: bool = False):
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         self.config = config
         self.cache = cache
         self.model_path = resolve_model(config.model)
-        self.name = f"llama.cpp:{self.model_path.name}:{config.decode.mode}"
+        self.adapter_path = resolve_adapter(config.adapter, self.model_path)
+        self.name = f"llama.cpp:{self.model_label}:{config.decode.mode}"
         if not llama_available():
             raise ModelError("llama-cpp-python is not installed: pip install 'jaxgrid-planner[planner]'")
         import llama_cpp
@@ -167,6 +176,7 @@ class LlamaCppPlanner:
                         n_threads=config.n_threads,
                         n_threads_batch=config.n_threads,
                         seed=config.seed,
+                        lora_path=str(self.adapter_path) if self.adapter_path is not None else None,
                         verbose=verbose,
                     )
                 except (ValueError, RuntimeError) as err:
@@ -174,7 +184,17 @@ class LlamaCppPlanner:
                 gc.collect()
         finally:
             sys.unraisablehook = hook
-        raise ModelError(f"llama.cpp cannot load {str(self.model_path)!r}: {error}")
+        adapter = f" with the adapter {str(self.adapter_path)!r}" if self.adapter_path is not None else ""
+        raise ModelError(f"llama.cpp cannot load {str(self.model_path)!r}{adapter}: {error}")
+
+    @property
+    def model_label(self) -> str:
+        """The model file's name, with the adapter's: what the planner's name and the benchmark rows show."""
+        return self.model_path.name + (f"+{self.adapter_path.name}" if self.adapter_path is not None else "")
+
+    def prompt(self, text: str) -> list[dict]:
+        """The first chat of a plan: the compact prompt with an adapter (what it was trained on), else the few-shot one."""
+        return compact_messages(text) if self.adapter_path is not None else plan_messages(text)
 
     # -- prompt --------------------------------------------------------------------------
     def _token_text(self, token: int) -> str:
@@ -194,7 +214,7 @@ class LlamaCppPlanner:
         if self._prefix is not None:
             return
         start = time.perf_counter()
-        a, b = (self.tokens(plan_messages(scene_text(s))) for s in EXAMPLE_SCENES[:2])
+        a, b = (self.tokens(self.prompt(scene_text(s))) for s in EXAMPLE_SCENES[:2])
         n = 0
         while n < min(len(a), len(b)) - 1 and a[n] == b[n]:
             n += 1
@@ -310,11 +330,16 @@ class LlamaCppPlanner:
     def cache_key(self, text: str) -> str:
         if self._model_sha is None:
             self._model_sha = file_sha256(self.model_path)
+        model_sha, prompt_version = self._model_sha, PROMPT_VERSION
+        if self.adapter_path is not None:
+            if self._adapter_sha is None:
+                self._adapter_sha = file_sha256(self.adapter_path)
+            model_sha, prompt_version = f"{model_sha}+lora:{self._adapter_sha}", COMPACT_PROMPT_VERSION
         return plan_key(
             canonical_text(text),
             parse_scene(text).mission,
-            self._model_sha,
-            PROMPT_VERSION,
+            model_sha,
+            prompt_version,
             grammar_for(text, self.config.decode),
             self.config.cache_params(),
         )
@@ -326,7 +351,7 @@ class LlamaCppPlanner:
             hit = self.cache.get(key)
             if hit is not None:
                 return hit
-        result = decode(self.generate, text, self.config.decode)
+        result = decode(self.generate, text, self.config.decode, prompt=self.prompt)
         if key is not None:
             self.cache.put(key, result)
         return result
@@ -337,5 +362,5 @@ class LlamaCppPlanner:
         other = object.__new__(LlamaCppPlanner)
         other.__dict__.update(self.__dict__)
         other.config = replace(self.config, decode=decode_config)
-        other.name = f"llama.cpp:{self.model_path.name}:{decode_config.mode}"
+        other.name = f"llama.cpp:{self.model_label}:{decode_config.mode}"
         return other

@@ -89,7 +89,8 @@ PROMPT_SHA256 = {"p1": "5339a70639053b1820db3b1af5fe6974790e52007f79fc1076dd336d
 # until it is listed here (in the key) or in NOT_IN_KEY (with the reason it cannot change a plan).
 OTHER_LLAMA = dict(n_ctx=2048, seed=1, temperature=0.7, max_tokens=100, thinking=True, decoder="choices")
 OTHER_DECODE = dict(mode="grammar", grammar_steps="useful", max_steps=6, repairs=0, fallback=False, shortest=False)
-NOT_IN_KEY = dict(model="enters by its file's hash", n_threads="speed only", n_batch="speed only", decode="its fields")
+NOT_IN_KEY = dict(model="enters by its file's hash", adapter="enters by its file's hash", n_threads="speed only",
+                  n_batch="speed only", decode="its fields")  # fmt: skip
 
 SCENE = (
     "The scene contains:\nTwo rooms. Left and right.\nThere is a locked red door between the rooms\n"
@@ -139,6 +140,26 @@ def test_the_model_enters_the_key_by_its_contents(model_file, tmp_path):
     assert offline_planner(other).cache_key(SCENE) != base
 
 
+def test_the_adapter_enters_the_key_by_its_contents_with_the_compact_prompts_version(model_file, tmp_path):
+    from pathlib import Path
+
+    base = offline_planner(model_file)
+    adapter = tmp_path / "a.gguf"
+    adapter.write_bytes(b"GGUF adapter one")
+    with_adapter = offline_planner(model_file)
+    with_adapter.adapter_path = adapter
+    renamed = tmp_path / "b.gguf"
+    renamed.write_bytes(adapter.read_bytes())
+    same = offline_planner(model_file)
+    same.adapter_path = renamed
+    other = offline_planner(model_file)
+    other.adapter_path = Path(tmp_path / "c.gguf")
+    other.adapter_path.write_bytes(b"GGUF adapter two")
+    assert with_adapter.cache_key(SCENE) != base.cache_key(SCENE)
+    assert same.cache_key(SCENE) == with_adapter.cache_key(SCENE)
+    assert other.cache_key(SCENE) != with_adapter.cache_key(SCENE)
+
+
 def test_the_scene_enters_the_key_canonically(model_file):
     planner = offline_planner(model_file)
     assert planner.cache_key(SCENE.lower()) == planner.cache_key(SCENE)
@@ -155,6 +176,28 @@ def prompt_sha256() -> str:
     texts = dict(chat=plan_messages(SCENE), repair=repair_message(verify(["go to goal"], SCENE)),
                  shorter=shorter_message(5, 3))  # fmt: skip
     return hashlib.sha256(json.dumps(texts, sort_keys=True).encode()).hexdigest()
+
+
+COMPACT_PROMPT_SHA256 = {"c1": "aef3c14ca60cf4145d432caeea892a63a6b5bbd655b2aaf4875818f0326c0ced"}
+
+
+def compact_prompt_sha256() -> str:
+    import hashlib
+    import json
+
+    from planner.prompt import compact_messages
+
+    return hashlib.sha256(json.dumps(compact_messages(SCENE), sort_keys=True).encode()).hexdigest()
+
+
+def test_a_compact_prompt_change_bumps_its_version():
+    """The committed adapter was trained on this prompt: a change needs a new version (and a retrained adapter)."""
+    from planner.prompt import COMPACT_PROMPT_VERSION
+
+    assert compact_prompt_sha256() == COMPACT_PROMPT_SHA256.get(COMPACT_PROMPT_VERSION), (
+        f"the compact prompt changed under {COMPACT_PROMPT_VERSION!r}: bump COMPACT_PROMPT_VERSION, retrain the "
+        f"adapter (train/finetune_planner.py), and pin {compact_prompt_sha256()}"
+    )
 
 
 def test_a_prompt_change_bumps_the_prompt_version():

@@ -1,0 +1,89 @@
+"""The LoRA adapter in the llama.cpp backend: which file `--adapter` resolves to, its errors, and a real load.
+
+The resolution tests need no model; the load test writes a small random adapter with planner/gguf_model.py
+and skips without llama-cpp-python, gguf or the embedded model.
+"""
+
+import importlib.util
+
+import pytest
+
+from planner import models
+from planner.models import ModelError, resolve_adapter
+from planner_llama_helpers import embedded_model_or_skip
+
+
+def test_none_means_the_base_model(tmp_path):
+    assert resolve_adapter("none", tmp_path / "m.gguf") is None
+    assert resolve_adapter("OFF", tmp_path / "m.gguf") is None
+
+
+def test_the_default_adapter_goes_only_with_the_embedded_model(tmp_path, monkeypatch):
+    other = tmp_path / "other.gguf"
+    other.write_bytes(b"GGUF other model")
+    packaged = tmp_path / "packaged.gguf"
+    packaged.write_bytes(b"GGUF adapter")
+    monkeypatch.setattr(models, "PACKAGED_ADAPTER", packaged)
+    monkeypatch.setattr(models, "embedded_model_path", lambda: tmp_path / "embedded.gguf")
+    assert resolve_adapter(None, other) is None and resolve_adapter("default", other) is None
+    assert resolve_adapter(None, tmp_path / "embedded.gguf") == packaged
+    monkeypatch.setattr(models, "PACKAGED_ADAPTER", tmp_path / "not-shipped.gguf")
+    assert resolve_adapter(None, tmp_path / "embedded.gguf") is None  # no adapter shipped: the base model
+
+
+def test_an_adapter_path_must_be_a_gguf_file(tmp_path):
+    with pytest.raises(ModelError, match="does not exist"):
+        resolve_adapter(tmp_path / "missing.gguf", tmp_path / "m.gguf")
+    text = tmp_path / "notes.txt"
+    text.write_text("hello")
+    with pytest.raises(ModelError, match="not a GGUF file"):
+        resolve_adapter(text, tmp_path / "m.gguf")
+    good = tmp_path / "a.gguf"
+    good.write_bytes(b"GGUF...")
+    assert resolve_adapter(str(good), tmp_path / "m.gguf") == good.resolve()
+
+
+def test_cli_adapter_errors_exit_2_with_one_line(tmp_path, capsys):
+    from planner.__main__ import main
+    from planner.paper import paper_scenes
+
+    scene = tmp_path / "scene.txt"
+    scene.write_text(paper_scenes()[0].text)
+    embedded_model_or_skip()
+    assert main(["--scene-file", str(scene), "--adapter", str(tmp_path / "missing.gguf"), "--no-cache"]) == 2
+    err = capsys.readouterr().err
+    assert "missing.gguf" in err and "does not exist" in err and err.count("\n") == 1
+    assert main(["--scene-file", str(scene), "--adapter", "none", "--ollama", "http://127.0.0.1:9", "--no-cache"]) == 2
+    assert "--adapter is for the llama.cpp backend" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # loads the embedded model twice and writes an adapter (~15 s)
+def test_a_written_adapter_loads_switches_to_the_compact_prompt_and_changes_the_key(tmp_path):
+    path = embedded_model_or_skip()
+    if importlib.util.find_spec("gguf") is None:
+        pytest.skip("gguf is not installed (pip install 'jaxgrid-planner[finetune]')")
+    import jax
+
+    from planner import gguf_model as gm
+    from planner.decoding import DecodeConfig
+    from planner.llama import LlamaConfig, LlamaCppPlanner
+    from planner.paper import paper_scenes
+    from planner.prompt import COMPACT_SYSTEM
+
+    hp, params = gm.load_gguf(path)
+    spec = gm.LoraSpec(rank=2, alpha=2.0, n_layers=1, targets=("q", "v"))
+    lora = gm.init_lora(jax.random.key(0), hp, params, spec)
+    lora = {t: {"a": p["a"], "b": p["b"] + 0.01} for t, p in lora.items()}
+    adapter = gm.write_lora_adapter(tmp_path / "tiny.gguf", hp, spec, lora)
+    decode = DecodeConfig(mode="grammar", grammar_steps="valid")
+    tuned = LlamaCppPlanner(LlamaConfig(adapter=str(adapter), decoder="choices", decode=decode))
+    base = LlamaCppPlanner(LlamaConfig(adapter="none", decoder="choices", decode=decode))
+    assert tuned.adapter_path == adapter.resolve() and base.adapter_path is None
+    assert tuned.name.startswith("llama.cpp:SmolLM2-135M-Instruct.Q4_1.gguf+tiny.gguf:")
+    text = paper_scenes()[12].text
+    rendered = tuned.llm.detokenize(tuned.tokens(tuned.prompt(text)), special=True).decode()
+    assert COMPACT_SYSTEM in rendered and "worked" not in rendered and len(tuned.tokens(tuned.prompt(text))) < 200
+    assert len(base.tokens(base.prompt(text))) > 1000  # the few-shot prompt
+    assert tuned.cache_key(text) != base.cache_key(text)
+    result = tuned.plan(text)
+    assert result.ok and result.steps[-1] == "go to goal"
