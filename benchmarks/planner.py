@@ -3,6 +3,7 @@
     python benchmarks/planner.py                      # paper scenes + 300 generated scenes (tens of minutes on 2 cores)
     python benchmarks/planner.py --quick              # paper scenes + 40 generated, fewer rows (a few minutes)
     python benchmarks/planner.py --model qwen3.gguf   # adds a user GGUF as more rows
+    python benchmarks/planner.py --adapter none default  # the embedded model without and with its LoRA adapter
     python benchmarks/planner.py --json out.json      # one record per table row
 
 Scene sets: "paper" is the original's 15 prompt-test scenes (planner/data/paper; the
@@ -171,13 +172,14 @@ def run_row(planner, cases: list[Case], label: dict, cold_cases: int = 0) -> dic
     return record
 
 
-def llm_rows(model: str | None, args, paper: list[Case], generated: list[Case], free_generated: list[Case]) -> list[dict]:
+def llm_rows(model: str | None, args, paper: list[Case], generated: list[Case], free_generated: list[Case],
+             adapter: str | None = None) -> list[dict]:  # fmt: skip
     from planner.llama import LlamaConfig, LlamaCppPlanner
 
-    base = LlamaCppPlanner(LlamaConfig(model=model, n_threads=args.threads, n_ctx=4096))
+    base = LlamaCppPlanner(LlamaConfig(model=model, adapter=adapter, n_threads=args.threads, n_ctx=4096))
     start = time.perf_counter()
     base.warm_up()
-    print(f"# {base.model_path.name}: load {base.load_s:.2f} s, system prompt {len(base._prefix)} tokens warmed in "
+    print(f"# {base.model_label}: load {base.load_s:.2f} s, system prompt {len(base._prefix)} tokens warmed in "
           f"{time.perf_counter() - start:.2f} s", flush=True)
     model_name = base.model_path.name
     configs = []
@@ -192,7 +194,8 @@ def llm_rows(model: str | None, args, paper: list[Case], generated: list[Case], 
         for set_name, cases in (("paper", paper), ("generated", gen_cases)):
             if not cases:
                 continue
-            label = dict(backend="llama.cpp", model=model_name, mode=mode, grammar_steps=steps, decoder=decoder,
+            label = dict(backend="llama.cpp", model=model_name,
+                         adapter=base.adapter_path.name if base.adapter_path is not None else None, mode=mode, grammar_steps=steps, decoder=decoder,
                          scene_set=set_name, threads=args.threads)
             row = run_row(planner, cases, label, cold_cases=args.cold if set_name == "paper" else 0)
             row["model_load_s"] = base.load_s
@@ -247,8 +250,9 @@ def print_row(row: dict) -> None:
     paths = " ".join(f"{k}={v}" for k, v in row["paths"].items())
     decided = "-" if row.get("plans_with_llm_decisions") is None else str(row["plans_with_llm_decisions"])
     reasons = ",".join(f"{k}:{v}" for k, v in row["invalid_reasons"].items()) or "-"
+    model = f"{row['model'][:7]}+lora" if row.get("adapter") else row["model"][:12]
     print(
-        f"{row['model'][:12]:12} {row['mode']:8} {row['grammar_steps']:7} {row.get('decoder', '-'):7} {row['scene_set']:9} {exact:>6} "
+        f"{model:12} {row['mode']:8} {row['grammar_steps']:7} {row.get('decoder', '-'):7} {row['scene_set']:9} {exact:>6} "
         f"{row['valid']:>4}/{n:<4} {row['valid_and_shortest']:>4}/{n:<4} "
         f"{row['multi_step_valid_and_shortest']:>3}/{row['multi_step_scenes']:<3} "
         f"{(row['fallback_rate'] or 0) * 100:5.1f}% {row['latency_median_warm_s']:6.2f} {row['latency_p90_warm_s']:6.2f} {cold:>6} "
@@ -269,7 +273,7 @@ def print_table_6(rows: list[dict]) -> None:
         print(f"  {model:44} {score:>2}/14   (paper, Ollama)")
     for row in rows:
         if row["scene_set"] == "paper":
-            name = f"{row['model'][:20]} {row['mode']}/{row['grammar_steps']}/{row.get('decoder', '-')}"
+            name = f"{row['model'][:20]}{'+lora' if row.get('adapter') else ''} {row['mode']}/{row['grammar_steps']}/{row.get('decoder', '-')}"
             first = row["first_try_valid"]
             print(f"  {name:44} {row['exact_of_14_scored']:>2}/14   (ours; {row['exact']}/15 all, "
                   f"{row['valid']}/15 valid, {first}/15 valid first try, fallback {row['paths'].get('fallback', 0)})")
@@ -282,6 +286,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--model", action="append", default=[], help="extra GGUF file (repeatable)")
     parser.add_argument("--no-embedded", action="store_true", help="skip the embedded SmolLM2 rows")
+    parser.add_argument("--adapter", nargs="+", default=["default"], metavar="PATH|none|default",
+                        help="the embedded model's rows once per adapter, e.g. 'none default' for base vs the committed "
+                             "LoRA side by side (default: default; --model files run without one)")
     parser.add_argument("--rows", nargs="*", default=list(DEFAULT_ROWS), help="LLM rows as mode:grammar_steps:decoder")
     parser.add_argument("--repairs", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
@@ -314,10 +321,10 @@ def main(argv=None) -> int:
                                                         grammar_steps="-", scene_set=set_name, threads=1))
             rows.append(row)
             print_row(row)
-    models = ([] if args.no_embedded else [None]) + args.model
-    for model in models:
+    runs = ([] if args.no_embedded else [(None, a) for a in args.adapter]) + [(m, "none") for m in args.model]
+    for model, adapter in runs:
         try:
-            rows += llm_rows(model, args, paper, generated, free_generated)
+            rows += llm_rows(model, args, paper, generated, free_generated, adapter=adapter)
         except Exception as err:  # a user model that cannot load is reported, the rest still runs
             print(f"# model {model or 'embedded'}: {type(err).__name__}: {err}", flush=True)
     print_table_6(rows)

@@ -66,6 +66,7 @@ class ScriptedLlama(LlamaCppPlanner):
         config = LlamaConfig() if config is None else config
         self.config, self.cache = config, cache
         self.model_path = Path("scripted-7b.gguf")
+        self.adapter_path = None if config.adapter in (None, "none", "default") else Path(config.adapter)
         self.name = f"llama.cpp:{self.model_path.name}:{config.decode.mode}"
         self.load_s = 0.25
         self._prefix = None
@@ -118,6 +119,21 @@ def assert_aligned(header: str, row: str):
 
 
 # --- the main path -------------------------------------------------------------------
+
+
+def test_adapter_rows_run_beside_the_base_rows(tmp_path, capsys, scripted_llama):
+    out_json = tmp_path / "rows.json"
+    args = ["--generated", "0", "--rows", "grammar:present:choices", "--cold", "0", "--json", str(out_json)]
+    assert bench.main(args + ["--adapter", "none", "tuned.gguf"]) == 0
+    out = capsys.readouterr().out
+    header, lines = table_lines(out)
+    assert [line.split()[:3] for line in lines] == [["symbolic", "symbolic", "-"], ["scripted-7b.", "grammar", "present"],
+                                                     ["scripte+lora", "grammar", "present"]]  # fmt: skip
+    for line in lines:
+        assert_aligned(header, line)
+    assert "# scripted-7b.gguf+tuned.gguf: load" in out
+    assert [r.get("adapter") for r in json.loads(out_json.read_text())[4:]] == [None, None, "tuned.gguf"]
+
 
 
 def test_symbolic_and_llm_rows_table_and_json(tmp_path, capsys, scripted_llama):
