@@ -2,18 +2,23 @@
 data are caught by the checksums; `--resume` falls back to the newest valid step; evaluate names
 the corrupt step; torn CSV rows are dropped on resume; CSVs without a checkpoint are kept; an
 unwritable --out fails before compiling; the planner CLI with an unwritable cache, a closed
-stdin and a huge mission line. Every fault gives one line and the documented exit code.
+stdin and a huge mission line; a real PPO run killed (-9) or signalled at a random point resumes to the
+uninterrupted run's end, bit for bit. Every fault gives one line and the documented exit code.
 The env's input checks are in tests/test_env.py."""
 
 from __future__ import annotations
 
 import csv
 import io
+import random
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
+import numpy as np
 import pytest
 
 from planner import __main__ as planner_cli
@@ -269,3 +274,77 @@ def test_planner_does_not_echo_a_huge_mission_line(monkeypatch, capsys):
     assert planner_cli.main(["--scene-file", "-", "--mode", "symbolic"]) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and len(err) < 500 and "(10,000,015 chars)" in err
+
+
+# --- a real run killed at a random point -----------------------------------------------------
+
+TINY_NET = ["--network-conv-features", "4,4,4", "--network-direction-features", "4", "--network-embed-dim", "4",
+            "--network-gru-features", "8", "--network-hidden", "16"]  # fmt: skip
+KILL_UPDATES = 10
+KILL_ARGS = ["--task", "toggle", "--rooms", "1", "--num-envs", "64", "--num-steps", "8", "--num-minibatches", "2",
+             "--pool-size", "128", "--pool-refresh", "16", "--seed", "5", "--steps", str(KILL_UPDATES * 64 * 8),
+             "--updates-per-call", "1", "--ckpt-minutes", "0", "--log-seconds", "0", *TINY_NET]  # fmt: skip
+TIMED_COLUMNS = {"wall_s", "steps_per_s"}  # the host's timings differ between runs
+
+
+def ppo_cli(out: Path, *extra: str) -> subprocess.Popen:
+    """train/ppo.py in a child process (the session's XLA flags and compile cache are inherited)."""
+    return subprocess.Popen([sys.executable, str(ROOT / "train" / "ppo.py"), *KILL_ARGS, "--out", str(out), *extra],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+
+
+def complete_steps(run: Path) -> int:
+    return sum(1 for p in (run / ckpt.CKPT_DIR).glob("*") if (p / "sha256.json").exists()) if (run / ckpt.CKPT_DIR).exists() else 0
+
+
+def run_rows(run: Path) -> list[dict]:
+    with open(run / "curve.csv") as f:
+        return [{k: v for k, v in r.items() if k not in TIMED_COLUMNS} for r in csv.DictReader(f)]
+
+
+def final_state(run: Path):
+    restored = ckpt.load(run)
+    return restored.meta["update"], jax.tree.leaves(restored.params)
+
+
+@pytest.fixture(scope="module")
+def straight_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("straight") / "run"
+    proc = ppo_cli(out)
+    log, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, log[-2000:]
+    return out
+
+
+@pytest.mark.slow  # the straight run, then per case the victim and its resume (~20 s a child on 2 cores, compile cached)
+@pytest.mark.parametrize("kind", ["kill-9", "sigterm-or-sigint"])
+def test_a_run_stopped_at_a_random_point_resumes_to_the_straight_runs_end(kind, straight_run, tmp_path):
+    """The victim is signalled after a random number of its per-update checkpoints, at a random moment of the
+    next update or save (the seed is in the message; SIGTERM or SIGINT drawn too); `--resume` then ends on the
+    straight run's parameters and CSV rows, bit for bit. SIGTERM / SIGINT save and exit 143 / 130 (once also
+    after a periodic save of the same step); kill -9 leaves at most a torn newest step."""
+    seed = random.randrange(2**32)
+    rng = random.Random(seed)
+    sig = signal.SIGKILL if kind == "kill-9" else rng.choice([signal.SIGTERM, signal.SIGINT])
+    after, delay = rng.randint(1, KILL_UPDATES // 2), rng.uniform(0.0, 0.3)
+    victim = tmp_path / "victim"
+    proc = ppo_cli(victim)
+    deadline = time.monotonic() + 300
+    while complete_steps(victim) < after and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    time.sleep(delay)
+    proc.send_signal(sig)
+    log, _ = proc.communicate(timeout=300)
+    why = f"seed {seed}: signal {sig.name} after {after} checkpoints + {delay:.2f} s"
+    if proc.returncode != 0:  # 0: it finished before the signal landed (a resume then changes nothing)
+        assert proc.returncode == {signal.SIGKILL: -9, signal.SIGTERM: 143, signal.SIGINT: 130}[sig], f"{why}\n{log[-3000:]}"
+    if sig != signal.SIGKILL and proc.returncode != 0:
+        assert "--resume" in log, why  # the stop line says how to go on
+    proc = ppo_cli(victim, "--resume")
+    log, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, f"{why}\n{log[-2000:]}"
+    (u_a, a), (u_b, b) = final_state(straight_run), final_state(victim)
+    assert u_a == u_b == KILL_UPDATES, why
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=why)
+    assert run_rows(victim) == run_rows(straight_run), why

@@ -200,6 +200,19 @@ def schedule_counts(opt_state):
 
 
 @pytest.mark.slow
+def test_two_interruptions_at_other_points_end_bit_for_bit_where_the_straight_run_does(cut_runs, tmp_path):
+    """Stopped after update 1 and again after update 3, resumed each time: the same final state and rows."""
+    straight, out = cut_runs[0], tmp_path / "twice"
+    for stops, resume in ((1, False), (2, True), (CUT + MORE - 3, True)):
+        train(TINY, out, resume=resume, stop_after_updates=stops, log=lambda s: None)
+    a, b = full_state(straight), full_state(out)
+    assert b.meta["update"] == CUT + MORE
+    for x, y in ((a.params, b.params), (a.opt_state, b.opt_state), (a.run_state, b.run_state)):
+        assert_same_tree(x, y)
+    assert curve_rows(out) == curve_rows(straight)
+
+
+@pytest.mark.slow
 def test_a_resumed_run_equals_the_uninterrupted_one_bit_for_bit(cut_runs):
     straight, resumed, _, lines = cut_runs
     assert any(f"at update {CUT} " in line for line in lines), lines

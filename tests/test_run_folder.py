@@ -64,6 +64,18 @@ def test_checkpoint_timer():
     assert not loop.checkpoint_due()
 
 
+def test_a_stop_right_after_a_periodic_checkpoint_does_not_save_the_step_again():
+    """A signal after the periodic save of step 2: the closing save would write step 2 twice (orbax refuses)."""
+    loop = HostLoop("[t]", total=5, ckpt_minutes=0.0, log=lambda _: None)
+    assert not loop.final_save_due(start=0)  # nothing done
+    loop.advance(2, 2, 1.0)
+    assert loop.final_save_due(start=0)
+    assert loop.checkpoint_due()
+    assert not loop.final_save_due(start=0)
+    loop.advance(1, 1, 1.0)
+    assert loop.final_save_due(start=0) and not loop.final_save_due(start=3)
+
+
 def test_a_used_folder_is_refused_and_stale_csvs_set_aside(tmp_path):
     lines = []
     folder = RunFolder(tmp_path / "run", "[t]", log=lines.append)

@@ -139,3 +139,15 @@ def test_sb3_measures_our_task_through_the_adapter():
     result = sb3.measure_sb3(2, 16, 1, 1, env_id="JaxGrid-GoToGoal-R1-v0")
     assert result["steps_per_s"] > 0 and result["samples_per_update"] == 32 and result["sb3_env"] == "JaxGrid-GoToGoal-R1-v0"
     assert result["rollout_s"] > 0 and result["learn_s"] > 0
+
+
+@pytest.mark.slow
+def test_xminigrid_rows_measure_both_views_or_skip(monkeypatch):
+    """XLand-MiniGrid's DoorKey-8x8, see-through and occluded (the `bench` extra), never an error row; without
+    the package, "skipped" rows."""
+    rows = envs.xminigrid_suite(base.SMOKE)
+    assert [(r["env"], r["view"]) for r in rows] == [(envs.XMINIGRID_ENV, envs.XMINIGRID_VIEWS[o]) for o in (False, True)]
+    for r in rows:
+        assert (r["status"] == "ok" and r["steps_per_s"] > 0 and 0 <= r["episodes_per_step"] <= 1) or r["status"] == base.SKIPPED, r
+    monkeypatch.setitem(sys.modules, "xminigrid", None)
+    assert all(r["status"] == base.SKIPPED for r in envs.xminigrid_suite(base.SMOKE))

@@ -386,7 +386,7 @@ def train_population(
     finally:
         run.folder.close()
     wall = run.wall0 + loop.elapsed_s
-    if loop.done > run.start_update:
+    if loop.final_save_due(run.start_update):
         run.save(loop.done, wall)
     summary = run.export_best(loop.done, wall)
     status = "done" if loop.done >= num_updates else "stopped (--resume continues)"

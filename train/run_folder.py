@@ -258,6 +258,7 @@ class HostLoop:
         self.timed_items, self.timed_s = 0, 0.0
         self.signal: int | None = None
         self.stop_reason: str | None = None
+        self.saved_at: int | None = None  # the step of the last periodic checkpoint
         self._previous: dict = {}
 
     def __enter__(self):
@@ -326,12 +327,18 @@ class HostLoop:
 
     def checkpoint_due(self) -> bool:
         """Whether `ckpt_minutes` have passed since the last periodic checkpoint (never at the end:
-        the final save is the trainer's); resets the timer when it says yes."""
+        the final save is the trainer's); resets the timer and records the step when it says yes."""
         now = time.perf_counter()
         if now - self.last_ckpt >= self.ckpt_s and self.done < self.total:
-            self.last_ckpt = now
+            self.last_ckpt, self.saved_at = now, self.done
             return True
         return False
+
+    def final_save_due(self, start: int) -> bool:
+        """Whether the trainer's closing checkpoint has work to save: steps were done since `start` and the
+        newest of them is not already the periodic checkpoint's (a signal or the time limit can stop the
+        loop right after one; saving that step twice is an error)."""
+        return self.done > start and self.done != self.saved_at
 
     @property
     def exit_code(self) -> int:

@@ -187,7 +187,7 @@ def train(
     finally:
         folder.close()
     wall = wall0 + loop.elapsed_s
-    if loop.done > start_update or not resume:
+    if loop.final_save_due(start_update) or (not resume and loop.saved_at is None):
         _save(algo, folder.out, cfg, runner, wall)
     if lead:
         algo.plot(curve.path, folder.out / "curve.png", cfg.task)

@@ -1,5 +1,5 @@
-"""The env suites of benchmarks/throughput.py: jaxgrid (and its step breakdown), navix and the
-original python minigrid, all with random actions.
+"""The env suites of benchmarks/throughput.py: jaxgrid (and its step breakdown), navix, XLand-MiniGrid
+and the original python minigrid, all with random actions.
 
 Every JAX measurement goes through one harness (`time_jax_scan`): a jitted `lax.scan` of K
 steps over a vmapped batch, compiled ahead of time (timed apart as `compile_s`), run once
@@ -261,6 +261,73 @@ def _navix_rows(cfg: BenchConfig) -> list[tuple[str, int]]:
     """(env, n_envs) pairs: the reference env at every batch size, the others at the secondary sizes."""
     return [(name, n) for name in cfg.navix_envs
             for n in (cfg.batch_sizes if name == NAVIX_REFERENCE else cfg.secondary_sizes())]
+
+
+# --- XLand-MiniGrid -------------------------------------------------------------------
+
+XMINIGRID_ENV = "MiniGrid-DoorKey-8x8"
+XMINIGRID_VIEWS = {False: "first-person (see-through)", True: "first-person (occluded)"}
+
+
+@functools.lru_cache(maxsize=None)
+def _xminigrid_env(name: str):
+    import xminigrid
+    from xminigrid.wrappers import GymAutoResetWrapper
+
+    env, params = xminigrid.make(name)
+    env = GymAutoResetWrapper(env)
+    return env, params, jax.jit(functools.partial(env.reset, params))
+
+
+def measure_xminigrid(name: str, n_envs: int, scan_steps: int, repeats: int, *, occluded: bool = False,
+                      seed: int = 0) -> dict:
+    """XLand-MiniGrid with its own auto-reset (`GymAutoResetWrapper`: `lax.cond(last, reset, ...)`) and its
+    7x7 symbolic view, see-through as it steps by default; `occluded` replaces the view with its MiniGrid
+    occlusion (`minigrid_field_of_view`, not wired into its envs), so that row also pays for the see-through
+    view the step computes."""
+    from xminigrid.core.observation import minigrid_field_of_view
+
+    env, params, reset_one = _xminigrid_env(name)
+    k_reset, k_env, k_run = jax.random.split(jax.random.PRNGKey(seed), 3)
+    first = reset_one(k_reset)  # tiled with a distinct key per env, as for navix: one compile for every batch
+    carry = jax.tree.map(lambda x: jnp.broadcast_to(x, (n_envs,) + jnp.shape(x)), first)
+    carry = carry.replace(state=carry.state.replace(key=jax.random.split(k_env, n_envs)))
+
+    def step_one(timestep, action):
+        timestep = env.step(params, timestep, action)
+        if occluded:
+            view = params.view_size
+            timestep = timestep.replace(observation=minigrid_field_of_view(timestep.state.grid, timestep.state.agent, view, view))
+        return timestep
+
+    env_step = jax.vmap(step_one)
+
+    def step_batch(key, timestep, actions, aux):
+        del key, aux  # the reset key lives in the state
+        timestep = env_step(timestep, actions)
+        return timestep, timestep.reward, timestep.last()
+
+    return time_jax_scan(step_batch, carry, None, n_envs, env.num_actions(params), scan_steps, repeats, k_run)
+
+
+@register("xminigrid")
+def xminigrid_suite(cfg: BenchConfig) -> list[dict]:
+    """DoorKey-8x8 see-through at every batch size, occluded at the secondary sizes."""
+    runs = [(False, n) for n in cfg.batch_sizes] + [(True, n) for n in cfg.secondary_sizes()]
+    try:
+        import xminigrid  # noqa: F401
+    except ImportError:
+        return [record("xminigrid", XMINIGRID_ENV, XMINIGRID_VIEWS[o], n, status=SKIPPED) for o, n in runs]
+    rows = []
+    for occluded, n in runs:
+        try:
+            result = measure_xminigrid(XMINIGRID_ENV, n, cfg.scan_length(n), cfg.repeats, occluded=occluded, seed=cfg.seed)
+            rows.append(record("xminigrid", XMINIGRID_ENV, XMINIGRID_VIEWS[occluded], n, **result))
+        except Exception as err:  # an optional comparison must not sink the whole run
+            rows.append(record("xminigrid", XMINIGRID_ENV, XMINIGRID_VIEWS[occluded], n,
+                               status=f"error: {type(err).__name__}: {err}"))  # fmt: skip
+        progress(rows[-1])
+    return rows
 
 
 # --- python minigrid -------------------------------------------------------------------
