@@ -146,7 +146,7 @@ def test_xminigrid_rows_measure_both_views_or_skip(monkeypatch):
     """XLand-MiniGrid's DoorKey-8x8, see-through and occluded (the `bench` extra), never an error row; without
     the package, "skipped" rows."""
     rows = envs.xminigrid_suite(base.SMOKE)
-    assert [(r["env"], r["view"]) for r in rows] == [(envs.XMINIGRID_ENV, envs.XMINIGRID_VIEWS[o]) for o in (False, True)]
+    assert [(r["env"], r["view"]) for r in rows] == [(envs.XMINIGRID_LABEL, envs.XMINIGRID_VIEWS[o]) for o in (False, True)]
     for r in rows:
         assert (r["status"] == "ok" and r["steps_per_s"] > 0 and 0 <= r["episodes_per_step"] <= 1) or r["status"] == base.SKIPPED, r
     monkeypatch.setitem(sys.modules, "xminigrid", None)

@@ -266,6 +266,7 @@ def _navix_rows(cfg: BenchConfig) -> list[tuple[str, int]]:
 # --- XLand-MiniGrid -------------------------------------------------------------------
 
 XMINIGRID_ENV = "MiniGrid-DoorKey-8x8"
+XMINIGRID_LABEL = f"xminigrid {XMINIGRID_ENV}"  # the table's env column (python minigrid's rows say MiniGrid-...)
 XMINIGRID_VIEWS = {False: "first-person (see-through)", True: "first-person (occluded)"}
 
 
@@ -317,14 +318,14 @@ def xminigrid_suite(cfg: BenchConfig) -> list[dict]:
     try:
         import xminigrid  # noqa: F401
     except ImportError:
-        return [record("xminigrid", XMINIGRID_ENV, XMINIGRID_VIEWS[o], n, status=SKIPPED) for o, n in runs]
+        return [record("xminigrid", XMINIGRID_LABEL, XMINIGRID_VIEWS[o], n, status=SKIPPED) for o, n in runs]
     rows = []
     for occluded, n in runs:
         try:
             result = measure_xminigrid(XMINIGRID_ENV, n, cfg.scan_length(n), cfg.repeats, occluded=occluded, seed=cfg.seed)
-            rows.append(record("xminigrid", XMINIGRID_ENV, XMINIGRID_VIEWS[occluded], n, **result))
+            rows.append(record("xminigrid", XMINIGRID_LABEL, XMINIGRID_VIEWS[occluded], n, **result))
         except Exception as err:  # an optional comparison must not sink the whole run
-            rows.append(record("xminigrid", XMINIGRID_ENV, XMINIGRID_VIEWS[occluded], n,
+            rows.append(record("xminigrid", XMINIGRID_LABEL, XMINIGRID_VIEWS[occluded], n,
                                status=f"error: {type(err).__name__}: {err}"))  # fmt: skip
         progress(rows[-1])
     return rows
