@@ -83,3 +83,41 @@ def test_training_prompt_is_the_backends_compact_prompt():
     assert "mission: go to goal" in text  # the scene as the model sees it: lower-cased
     assert e.answer[-1] == tok.token_eos() and e.steps == len(scene.expected)
     assert tok.detokenize(list(e.answer[:-1])).decode() == "\n".join(f"{i}. {s}" for i, s in enumerate(scene.expected, 1))
+
+
+@pytest.mark.slow  # compiles the generator for two worlds (~45 s on 2 busy cores)
+def test_labelled_scenes_have_the_shares_and_skip_excluded_texts(monkeypatch):
+    from planner.scene_io import canonical_text, parse_scene
+    from planner.symbolic import shortest_plan
+
+    monkeypatch.setattr(ft, "GENERATOR_BATCH", 256)
+    first = ft.labelled_scenes(20, seed=5, one_step_share=0.25, all_kinds_share=0.5, exclude=set())
+    assert len(first) == 20 and len({canonical_text(t) for t, _ in first}) == 20
+    assert sum(len(p) == 1 for _, p in first) == 4  # round(10 * 0.25) per world (Python rounds 2.5 to 2)
+    assert all(shortest_plan(parse_scene(t)) == p for t, p in first[:5])
+    exclude = {canonical_text(t) for t, _ in first[:10]}
+    again = ft.labelled_scenes(20, seed=5, one_step_share=0.25, all_kinds_share=0.5, exclude=exclude)
+    assert not {canonical_text(t) for t, _ in again} & {canonical_text(t) for t, _ in first[:10]}
+
+
+@pytest.mark.slow  # loads the embedded model, generates scenes, compiles the step and the eval twice (minutes)
+def test_a_tiny_run_writes_its_folder_refuses_a_rerun_and_resumes(tmp_path, monkeypatch, capsys):
+    embedded_model_or_skip()
+    pytest.importorskip("gguf")
+    monkeypatch.setattr(ft, "GENERATOR_BATCH", 256)
+    monkeypatch.setattr(ft, "BENCHMARK_SCENES", 16)
+    out = tmp_path / "run"
+    flags = ["--out", str(out), "--examples", "8", "--heldout", "4", "--batch-size", "4", "--lora-layers", "2",
+             "--lora-rank", "2", "--lora-targets", "q,down", "--eval-every", "1"]  # fmt: skip
+    assert ft.main(flags + ["--steps", "1"]) == 0
+    for name in ("config.json", "curve.csv", "eval.csv", "adapter.gguf", "ckpt/1"):
+        assert (out / name).exists(), name
+    assert ft.main(flags) == 2 and "already holds checkpoints" in capsys.readouterr().err
+    assert ft.main(["--out", str(out), "--resume", "--steps", "2"]) == 0
+    assert "resumed from" in capsys.readouterr().out
+    rows = (out / "eval.csv").read_text().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2"]
+    import gguf
+
+    names = sorted(t.name for t in gguf.GGUFReader(str(out / "adapter.gguf")).tensors)
+    assert names == sorted(f"blk.{i}.{n}.weight.lora_{p}" for i in (28, 29) for n in ("attn_q", "ffn_down") for p in "ab")

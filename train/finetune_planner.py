@@ -51,6 +51,7 @@ TAG = "[finetune]"
 SEQ_MULTIPLE, ANSWER_MULTIPLE = 32, 16
 ADAPTER_FILE = "adapter.gguf"
 BENCHMARK_SEED, BENCHMARK_SCENES = 0, 1000  # benchmarks/planner.py's generated set (seed 0): never trained on
+GENERATOR_BATCH = 2000  # scenes drawn per generator call while filling the shares
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,7 +152,7 @@ def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: f
         for world, params in (("goal", goal), ("kinds", kinds)):
             if all(len(got[world, one]) >= want[world, one] for one in (True, False)):
                 continue
-            for scene in generated_scenes(params, seed * 1_000_003 + rounds * 2 + (world == "kinds"), 2000):
+            for scene in generated_scenes(params, seed * 1_000_003 + rounds * 2 + (world == "kinds"), GENERATOR_BATCH):
                 plan = shortest_plan(scene)
                 text = scene_text(scene)
                 key = canonical_text(text)
