@@ -211,6 +211,7 @@ def test_a_model_that_cannot_load_is_reported_and_the_rest_still_runs(tmp_path, 
     assert [(r["source"], r["model"]) for r in json.loads(out_json.read_text())][4:] == [("ours", "symbolic")]
 
 
+@pytest.mark.slow
 def test_generated_scenes_rows(capsys, scripted_llama, monkeypatch):
     cases = bench.generated_cases(3, seed=0)  # compiles jaxgrid's generator for the complex world (a few s)
     assert [c.id for c in cases] == ["gen_0_0", "gen_0_1", "gen_0_2"]

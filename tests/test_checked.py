@@ -23,6 +23,7 @@ def first(tree):
     return jax.tree.map(lambda x: x[0], tree)
 
 
+@pytest.mark.slow
 def test_a_valid_step_passes_and_equals_the_plain_step(states):
     err, out = CHECKED_STEP(jax.random.key(1), first(states), jnp.int32(2), PARAMS)
     assert err.get() is None

@@ -22,7 +22,7 @@ def test_the_docs_have_snippets():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("code", snippets())
+@pytest.mark.parametrize("code", list(snippets()))
 def test_snippet_runs(code, capsys):
     for module, extra in NEEDS.items():
         if re.search(rf"\b(import|from) {module}\b", code) and importlib.util.find_spec(module) is None:

@@ -55,6 +55,7 @@ def run(state, actions, params=TRAIN):
     return state, out
 
 
+@pytest.mark.slow
 def test_observation_shapes_and_dtypes(pool):
     state, obs = W.reset_from_pool(jax.random.key(0), pool)
     chex.assert_shape(obs.image, (7, 7, 3))
@@ -68,6 +69,7 @@ def test_observation_shapes_and_dtypes(pool):
     chex.assert_shape([reward, terminated, truncated], ())
 
 
+@pytest.mark.slow
 def test_jit_vmap_without_retracing():
     @jax.jit
     @chex.assert_max_traces(n=1)
@@ -174,6 +176,7 @@ def test_truncation_at_max_steps():
     assert [o[2] for o in out] == [False, True] and out[1][0] == 0.0
 
 
+@pytest.mark.slow
 def test_frame_stack_zero_fills_and_shifts(pool):
     _, obs = W.reset_from_pool(jax.random.key(3), pool)
     stacked = W.stack_first(obs)
@@ -187,6 +190,7 @@ def test_frame_stack_zero_fills_and_shifts(pool):
     assert (restarted.image == stacked.image).all() and (restarted.direction == stacked.direction).all()
 
 
+@pytest.mark.slow
 def test_auto_reset_draws_from_the_pool_and_refresh_rotates_it(pool):
     params = TRAIN
     state, _ = W.reset_from_pool(jax.random.key(1), pool)
@@ -201,6 +205,7 @@ def test_auto_reset_draws_from_the_pool_and_refresh_rotates_it(pool):
     assert changed[:3] == [True] * 3 and not any(changed[3:])
 
 
+@pytest.mark.slow
 def test_train_step_restarts_the_stack_and_keeps_the_final_obs(pool):
     params = TRAIN
     state = W.train_reset(jax.random.key(1), pool)
@@ -292,6 +297,7 @@ def test_bad_task_mission_and_colour_raise_clear_errors():
         jaxgrid.tokenize("go to 3 keys")
 
 
+@pytest.mark.slow
 def test_vec_steps_match_per_env_steps_and_reset_from_the_pool(pool):
     params = TRAIN
     states = W.vec_train_reset(jax.random.key(1), pool, 6)

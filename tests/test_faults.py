@@ -67,6 +67,7 @@ def abstract_state():
 # --- checkpoints ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_bit_flip_in_the_params_is_caught_and_evaluate_names_the_step(tmp_path, state, capsys):
     step_dir = save(tmp_path / "run", state)
     assert ckpt.verify(step_dir) is True
@@ -254,6 +255,7 @@ def test_planner_with_an_unwritable_cache_dir_plans_without_the_cache(tmp_path, 
     assert PlanCache(cache_dir).put("ab" * 32, FakeLlamaPlanner(None).plan("")) is False  # never raises
 
 
+@pytest.mark.slow
 def test_planner_with_stdin_closed_is_one_line_exit_2(monkeypatch, capsys):
     monkeypatch.setattr(sys, "stdin", None)
     assert planner_cli.main(["--scene-file", "-", "--mode", "symbolic"]) == 2

@@ -137,6 +137,7 @@ def test_generated_layouts_satisfy_the_placement_rules(config, seed):
         assert _solvable(state), jaxgrid.describe(state)
 
 
+@pytest.mark.slow
 def test_keys_for_locked_doors_are_where_the_original_puts_them():
     """2 rooms: in the agent's room; 3 rooms: the two doors of the agent's room have keys there and the far
     door none; 4 rooms: far-door keys in the neighbouring room that borders that door."""
@@ -165,6 +166,7 @@ def test_keys_for_locked_doors_are_where_the_original_puts_them():
     assert checked > 200
 
 
+@pytest.mark.slow
 def test_distributions_match_the_original():
     """Room counts, door locks, boxed keys and subtask kinds are drawn as the original draws them."""
     n = 2000

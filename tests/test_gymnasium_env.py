@@ -44,6 +44,7 @@ CHECKED_FAST = (FAST_ID, "JaxGrid-Complex-v0")
 @pytest.mark.parametrize("env_id", [
     pytest.param(i, marks=() if i in CHECKED_FAST else pytest.mark.slow) for i in jaxgrid.registered_environments()
 ])
+@pytest.mark.slow
 def test_check_env(env_id):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # gymnasium's checker warns about what it does not fail on
@@ -53,6 +54,7 @@ def test_check_env(env_id):
         assert env.render().shape == (11 * 32, 11 * 32, 3)
 
 
+@pytest.mark.slow
 def test_single_env_steps_as_jaxgrid_step():
     env = gym.make(FAST_ID, **SHORT).unwrapped
     obs, info = env.reset(seed=3)
@@ -82,6 +84,7 @@ def test_single_env_steps_as_jaxgrid_step():
         env.step(1.5)
 
 
+@pytest.mark.slow
 def test_vector_env_auto_resets_in_the_same_step():
     n = 4
     envs = gym.make_vec(FAST_ID, num_envs=n, render_mode="rgb_array", **SHORT)
@@ -124,6 +127,7 @@ def test_vector_env_auto_resets_in_the_same_step():
             envs.step(bad)
 
 
+@pytest.mark.slow
 def test_sb3_ppo_trains_on_the_adapter():
     """A few hundred steps of stable-baselines3's PPO (MlpPolicy on the flattened dict obs) through gymnasium.make."""
     sb3 = pytest.importorskip("stable_baselines3")

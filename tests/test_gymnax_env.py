@@ -49,6 +49,7 @@ def test_a_bad_id_names_the_close_ones():
         jaxgrid.make("JaxGrid-Toggle-v0", max_steps=0)
 
 
+@pytest.mark.slow
 def test_spaces_sample_inside_and_check_in_jit():
     env, params = jaxgrid.make("JaxGrid-Pickup-R1-v0")
     action_space, obs_space = env.action_space(params), env.observation_space(params)
@@ -109,6 +110,7 @@ def _row(tree, *index):
     return jax.tree.map(lambda x: x[index], tree)
 
 
+@pytest.mark.slow
 def test_rollout_shapes_and_spaces(rollout):
     env, params, (_, first_obs, _, (_, _, obs, state, reward, done, info)) = rollout
     assert obs.image.shape == (N_STEPS, N_ENVS, 7, 7, 3) and obs.image.dtype == jnp.uint8
@@ -124,6 +126,7 @@ def test_rollout_shapes_and_spaces(rollout):
     assert int(state.step_count.max()) < ROLLOUT_MAX_STEPS  # auto-reset: no env runs past its budget
 
 
+@pytest.mark.slow
 def test_rollout_equals_todays_api_step_for_step(rollout):
     """Replay every env with jaxgrid.reset / jaxgrid.step: same keys and actions, same obs, states, rewards;
     where an episode ends, the next one is jaxgrid.reset with that step's key."""
@@ -179,6 +182,7 @@ def test_one_env_and_nested_vmaps_equal_the_batched_rollout(rollout):
         _tree_equal((_row(shared[0], i), _row(shared[1], i)), (ref_obs, ref_state), f"shared state, key {i}")
 
 
+@pytest.mark.slow
 def test_checked_actions_outside_jit():
     env, params = jaxgrid.make(ROLLOUT_ID, max_steps=ROLLOUT_MAX_STEPS)
     state, _ = REF_RESET(jax.random.key(0), params)
@@ -199,6 +203,7 @@ def test_checked_actions_outside_jit():
         env.step_env(None, state, 2, {"max_steps": 3})
 
 
+@pytest.mark.slow
 def test_jaxgrid_imports_no_gymnasium():
     """gymnasium is an optional extra: only jaxgrid.gymnasium_env imports it."""
     code = "import sys, jaxgrid, jaxgrid.functional_env, jaxgrid.registry; assert 'gymnasium' not in sys.modules"

@@ -153,6 +153,7 @@ def test_done_switches_subtask_and_an_exhausted_plan_is_replanned():
     assert planner.texts[0] == jaxgrid.describe(two_rooms_loose_key())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reset_stack", [False, True])
 def test_frame_stack_carries_over_between_subtasks_unless_reset(reset_stack):
     layouts = batch([two_rooms_loose_key()] * E)
@@ -184,6 +185,7 @@ def test_oracle_and_symbolic_planner_reach_the_goal_on_hand_built_scenes():
         assert int(final.step_count) == log.steps and int(final.grid[x, y, 0]) == GOAL
 
 
+@pytest.mark.slow
 def test_replan_sees_the_current_scene_and_a_garbage_planner_is_an_invalid_plan():
     start = two_rooms_loose_key()
     after_pickup = dataclasses.replace(scene_from_state(start), carrying="red key")
@@ -220,6 +222,7 @@ def two_rooms_box_without_the_key():
     )  # fmt: skip
 
 
+@pytest.mark.slow
 def test_a_plan_valid_on_the_text_but_not_on_the_true_scene_is_the_planners_fault():
     """The symbolic planner trusts the rule; the true box breaks it. The oracle executor carries out
     what it can and the episode fails, and the blame is the plan's, not the executor's."""

@@ -69,6 +69,7 @@ def test_loss_is_cross_entropy_to_the_labels(rollout):
     assert 0.0 <= float(aux["agreement"]) <= 1.0
 
 
+@pytest.mark.slow
 def test_shortest_target_is_minus_log_of_the_sets_probability():
     logits = jnp.array([[2.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.5], [0.0] * 7])
     allowed = jnp.array([[True, False, True, False, False, False, False], [False] * 6 + [True]])

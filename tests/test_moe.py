@@ -45,6 +45,7 @@ def mid_episode():
     return states, stacked
 
 
+@pytest.mark.slow
 def test_route_by_mission_id_equals_the_gate_on_the_env_tokens(committed, mid_episode):
     """The policy's table lookup is the gate run on each env's own mission tokens."""
     restored, gate_config = committed
@@ -55,6 +56,7 @@ def test_route_by_mission_id_equals_the_gate_on_the_env_tokens(committed, mid_ep
     np.testing.assert_array_equal(np.asarray(obs.mission), MISSION_TOKENS[np.asarray(obs.mission_id)])
 
 
+@pytest.mark.slow
 def test_moe_action_equals_the_chosen_experts_action(mid_episode):
     executor, meta = load_executor("moe", COMMITTED)
     assert meta["trained_task"] == "all" and len(meta["experts"]) == 4

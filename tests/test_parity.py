@@ -159,6 +159,7 @@ def _pose_images(state, pos, dirs, see_through_walls):
     return jax.vmap(lambda p, d: observe(state.replace(agent_pos=p, agent_dir=d), see_through_walls).image)(pos, dirs)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("see_through_walls", [True, False])
 def test_view_pose_sweep_matches_minigrid(see_through_walls):
     """Every free cell x every direction, on layouts of every room count, in both view modes."""

@@ -84,6 +84,7 @@ def test_exploit_copies_a_top_agent_exactly(seed, n):
     assert np.array_equal(np.asarray(new.recent_count), np.where(replaced, 0, 4))
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), resample_p=st.sampled_from([0.0, 0.25, 1.0]))
 def test_perturb_stays_in_bounds_and_leaves_unmasked_agents_alone(seed, resample_p):
@@ -104,6 +105,7 @@ def test_perturb_stays_in_bounds_and_leaves_unmasked_agents_alone(seed, resample
                 assert np.all(np.isclose(x[::2], options[:, ::2], rtol=1e-6).any(0)), name
 
 
+@pytest.mark.slow
 def test_pb2_proposal_stays_in_bounds_and_follows_the_gains():
     pytest.importorskip("sklearn")  # the `pbt` extra
     rng = np.random.default_rng(0)

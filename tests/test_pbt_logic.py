@@ -51,6 +51,7 @@ def _runners(n: int) -> Runner:
                   update=jnp.zeros(n, jnp.int32))  # fmt: skip
 
 
+@pytest.mark.slow
 def test_exploit_replaces_the_worst_with_the_best_and_explore_moves_only_the_copies():
     n = len(SCORES)
     runners, hps = _runners(n), pbt.sample_hparams(jax.random.key(3), n)
@@ -95,6 +96,7 @@ def _hps_at(values: dict, n: int) -> Hyperparams:
     return Hyperparams(**{name: jnp.full(n, values[name], pbt._dtype(name)) for name in HYPER_FIELDS})
 
 
+@pytest.mark.slow
 def test_perturb_multiplies_by_the_factor_and_clips_to_the_range():
     lows = {name: dim.low if isinstance(dim, Range) else dim.values[0] for name, dim in SEARCH_SPACE.items()}
     highs = {name: dim.high if isinstance(dim, Range) else dim.values[-1] for name, dim in SEARCH_SPACE.items()}
@@ -282,6 +284,7 @@ def killed(tmp_path_factory):
     return SimpleNamespace(out=out, saved=saved, lines={name: (out / name).read_text().splitlines() for name in CSVS})
 
 
+@pytest.mark.slow
 def test_rounds_on_scripted_scores_copy_from_the_best_and_record_what_they_did(killed):
     rows = _rows(killed.lines["population.csv"])
     r0, r2, r4, r6 = (_round(rows, u) for u in (0, 2, 4, 6))
@@ -379,6 +382,7 @@ def test_resume_keeps_the_population_rows_up_to_the_checkpoint(killed, tmp_path,
     assert not [line for line in lines if "warning" in line], lines
 
 
+@pytest.mark.slow
 def test_a_resumed_run_logs_what_the_uninterrupted_run_logged(killed, tmp_path, monkeypatch):
     """Resumed at the checkpoint and run to the end, the population's rounds (scores, donors, PB2's picks) and
     curve are the killed run's, which logged every update: the resume is exact."""

@@ -31,6 +31,7 @@ def starts(tmp_path_factory):
     return states, summary, path
 
 
+@pytest.mark.slow
 def test_every_episode_hands_over_its_subtasks_as_fresh_starts(starts):
     states, summary, _ = starts
     kinds = np.asarray(MISSION_KIND)[np.asarray(states.mission_id)]
@@ -45,6 +46,7 @@ def test_every_episode_hands_over_its_subtasks_as_fresh_starts(starts):
     assert np.any(np.asarray(states.carrying[:, 0])[toggles] == KEY)
 
 
+@pytest.mark.slow
 def test_the_oracle_completes_every_start_as_its_own_subtask_episode(starts):
     """The snapshots are consistent worlds: each subtask is achievable from its start."""
     states, _, path = starts
@@ -53,6 +55,7 @@ def test_the_oracle_completes_every_start_as_its_own_subtask_episode(starts):
     assert np.all(result["reward"] > 0), np.flatnonzero(result["reward"] <= 0)
 
 
+@pytest.mark.slow
 def test_save_load_round_trip_and_clear_errors(starts, tmp_path):
     states, summary, path = starts
     loaded, obs, meta = ss.load(path)
@@ -70,6 +73,7 @@ def test_save_load_round_trip_and_clear_errors(starts, tmp_path):
         ss.load(tmp_path / "other.npz")
 
 
+@pytest.mark.slow
 def test_the_file_format_imports_neither_the_planner_nor_the_loop():
     """PPO loads start states through train/start_states.py alone."""
     code = ("import sys, train.start_states; "
@@ -79,6 +83,7 @@ def test_the_file_format_imports_neither_the_planner_nor_the_loop():
     assert out.strip() == "[]"
 
 
+@pytest.mark.slow
 def test_fixed_rows_are_drawn_at_their_rate_and_never_refreshed(starts):
     states, _, path = starts
     loaded, obs, _ = ss.load(path)

@@ -80,6 +80,7 @@ def test_without_huggingface_hub_the_error_names_the_extra(monkeypatch):
         resolve_model("hf:Qwen/Qwen3-0.6B-GGUF/Qwen3-0.6B-Q8_0.gguf")
 
 
+@pytest.mark.slow
 def test_the_planner_cli_reports_a_hub_error_in_one_line_with_exit_code_2():
     """Whatever is installed here, a hub name that cannot be fetched is a usage error, not a traceback."""
     scene = (ROOT / "planner" / "data" / "paper" / "multi_2.txt").read_text()

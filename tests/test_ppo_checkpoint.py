@@ -157,6 +157,7 @@ def test_bad_sizes_are_errors_not_defaults(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script", ["train/ppo.py", "train/evaluate.py"])
 def test_bad_task_is_a_clear_usage_error(script):
     proc = subprocess.run(

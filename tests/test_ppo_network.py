@@ -41,6 +41,7 @@ def _eqns(jaxpr):
                     yield from _eqns(inner)
 
 
+@pytest.mark.slow
 def test_output_shapes(net):
     model, params = net
     batch = 37
@@ -70,6 +71,7 @@ def test_parameter_count_and_init(net):
         np.testing.assert_allclose(w.T @ w, 2.0 * np.eye(w.shape[1]), atol=1e-4, err_msg=k)
 
 
+@pytest.mark.slow
 def test_image_encoder_matches_a_native_convolution(net, obs6):
     """The conv sees (x, y) spatially and frames x channels (oldest first) as input channels,
     and the patch-matmul convolution equals XLA's: conv 2x2 -> relu -> maxpool 2 -> conv -> relu -> conv -> relu."""
@@ -200,6 +202,7 @@ def test_prefix_tree_structure():
         prefix_tree(np.zeros(3, np.int32))
 
 
+@pytest.mark.slow
 def test_mission_table_gathers_each_samples_own_mission(net, obs6):
     model, params = net
 
@@ -235,6 +238,7 @@ def test_gru_matches_pytorch_convention():
     np.testing.assert_allclose(gru.apply({"params": p}, x), h, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("shared,groups", [(True, 1), (False, 1), (True, 2), (True, 3)])
 def test_gru_hand_written_gradient_matches_autodiff(shared, groups):
     from train.mission_gru import _chain_tokens, _forest_gru_forward, forest_gru_recurrence
@@ -255,6 +259,7 @@ def test_gru_hand_written_gradient_matches_autodiff(shared, groups):
         np.testing.assert_allclose(g, w, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_gru_over_the_prefix_tree_equals_the_gru_per_sequence():
     tokens = np.array([[1, 2, 3, 0], [1, 2, 4, 0], [3, 1, 0, 0], [1, 2, 3, 0]])
     x = jax.random.normal(jax.random.key(1), (5, 6))[tokens]  # (4, 4, 6): embedded tokens
@@ -300,6 +305,7 @@ def whole_table(net):
     return _table_and_grad(net, 1)  # compiled once for every group count below
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("groups", [2, 4])
 def test_mission_table_in_groups_equals_the_whole(net, whole_table, groups):
     """Splitting the GRU into groups (one per device when sharded) changes nothing but the rounding."""

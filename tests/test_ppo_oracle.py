@@ -72,6 +72,7 @@ def hand_results():
     return run_episodes(oracle_policy, None, PARAMS, (states, obs), jax.random.key(0))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("i", range(len(CASES)), ids=[c[0] for c in CASES])
 def test_oracle_hand_built(hand_results, i):
     name, _, steps = CASES[i]

@@ -226,6 +226,7 @@ def run_cli(*args, cwd):
                           timeout=300, env={**os.environ, "PYTHONPATH": str(REPO), "JAX_PLATFORMS": "cpu"})
 
 
+@pytest.mark.slow
 def test_cli_demo_writes_a_png_and_a_gif(tmp_path):
     policy = tmp_path / "my_policy.py"
     policy.write_text("def forward(key, obs):\n    return 2\n")
@@ -239,6 +240,7 @@ def test_cli_demo_writes_a_png_and_a_gif(tmp_path):
         assert gif.format == "GIF" and gif.n_frames == 4 and gif.size[0] == GRID_SIZE * 32
 
 
+@pytest.mark.slow
 def test_cli_bad_policy_is_a_clear_error(tmp_path):
     result = run_cli("episode", "--out", str(tmp_path / "e.gif"), "--policy", "no_such_pkg.policies:act", cwd=tmp_path)
     assert result.returncode == 2

@@ -114,6 +114,7 @@ Lower right room contains:
 Mission: go to goal"""
 
 
+@pytest.mark.slow
 def test_current_state_reveals_opened_box_and_drops_carried_objects():
     params = jaxgrid.EnvParams(hierarchical=True)
     state = table3_state()
@@ -135,6 +136,7 @@ def test_structured_scene_fields():
     assert jaxgrid.scene_text(scene) == TABLE3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["all", "complex"])
 def test_generated_scene_text_lists_every_visible_object_once(task):
     params = jaxgrid.params_for_task(task, room_counts=(1, 2, 3, 4) if task == "all" else (2, 3, 4))

@@ -10,6 +10,7 @@ from benchmarks import throughput
 from benchmarks.throughput_suites import base, envs, sb3, training
 
 
+@pytest.mark.slow
 def test_throughput_smoke(tmp_path, monkeypatch):
     result = envs.measure_jaxgrid(8, 10, 1, pool_size=16)
     row = base.record("jaxgrid", "jaxgrid auto_reset_step", "see-through", 8, **result)
@@ -133,6 +134,7 @@ def test_sb3_suite_has_a_row_on_our_task_and_the_summary_names_each_env(monkeypa
     assert [r["sb3_env"] for r in off] == [sb3.SB3_ENV]
 
 
+@pytest.mark.slow
 def test_sb3_measures_our_task_through_the_adapter():
     pytest.importorskip("stable_baselines3")
     pytest.importorskip("gymnasium")
