@@ -14,6 +14,9 @@ from __future__ import annotations
 import csv
 import functools
 import json
+import os
+import shutil
+import signal
 
 import chex
 import jax
@@ -327,3 +330,69 @@ def test_missing_teacher_is_a_one_line_error(tmp_path, teacher_dirs, capsys):
     assert not (tmp_path / "run").exists()
     assert D.main(["--teachers", "jump=x", "--out", str(tmp_path / "run")]) == 2
     assert "unknown teacher 'jump'" in capsys.readouterr().err
+
+
+# --- stop and --resume -----------------------------------------------------------------
+
+RESUME_CFG = CFG.replace(epochs=3, dagger_rounds=1, dagger_episodes=8)
+TIMED = {"wall_s", "samples_per_s"}  # the host's timings differ between runs
+
+
+def distill_rows(run):
+    with open(run / "curve.csv") as f:
+        return [{k: v for k, v in r.items() if k not in TIMED} for r in csv.DictReader(f)]
+
+
+def stopped_run(out, teacher_dirs, after: str):
+    """A run sent SIGTERM as it logs `after` (an epoch line): it stops after that epoch with exit code 143."""
+    def log(line):
+        if line.startswith(f"[distill] {after} "):
+            os.kill(os.getpid(), signal.SIGTERM)
+    summary = D.distill(RESUME_CFG, teacher_dirs, out, log=log, ckpt_minutes=0.0)
+    assert summary["exit_code"] == 143 and summary["stopped"] == "SIGTERM"
+
+
+@pytest.fixture(scope="module")
+def straight_distill(tmp_path_factory, teacher_dirs):
+    out = tmp_path_factory.mktemp("distill") / "straight"
+    assert D.distill(RESUME_CFG, teacher_dirs, out, log=lambda _: None, ckpt_minutes=0.0)["exit_code"] == 0
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("after", ["round 0 epoch 2/3", "round 0 epoch 3/3", "round 1 epoch 1/3", "killed"])
+def test_a_stopped_run_resumes_to_the_straight_runs_end(after, straight_distill, teacher_dirs, tmp_path, capsys):
+    """Stopped inside round 0, at its end (before the DAgger round collects) and inside the DAgger round; "killed":
+    stopped at round 1 epoch 2 with last/ put back to round 1 epoch 1, as a kill -9 between two last/ saves leaves
+    it (the best, the CSV rows and the round already a step ahead). --resume ends on the straight run's last and
+    best parameters and CSV rows, bit for bit."""
+    out = tmp_path / "run"
+    if after == "killed":
+        stopped_run(tmp_path / "earlier", teacher_dirs, "round 1 epoch 1/3")
+        stopped_run(out, teacher_dirs, "round 1 epoch 2/3")
+        shutil.rmtree(out / "last")
+        shutil.copytree(tmp_path / "earlier" / "last", out / "last")
+    else:
+        stopped_run(out, teacher_dirs, after)
+    assert D.main(["--out", str(out), "--resume"]) == 0
+    assert "resuming" in capsys.readouterr().out
+    for item in ("last", ""):  # last/: the final parameters; the run itself: the best (what evaluate reads)
+        a, b = ckpt.load(straight_distill / item), ckpt.load(out / item)
+        assert a.meta["samples_seen"] == b.meta["samples_seen"]
+        for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert distill_rows(out) == distill_rows(straight_distill)
+    assert [r["round"] for r in json.loads((out / "summary.json").read_text())["rounds"]] == [0, 1]
+
+
+def test_resume_refuses_changed_flags_and_a_folder_without_last(tmp_path, teacher_dirs, capsys):
+    assert D.main(["--out", str(tmp_path / "none"), "--resume"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    run = tmp_path / "run"
+    config = dict(network=TINY_NET.to_dict(), task="all", distill=dict(RESUME_CFG.to_dict(), teachers=list(teacher_dirs.values())))
+    ckpt.save(run / "last", 64, init_params(jax.random.key(0), TINY_NET)[1], config, dict(round=0, epoch=1))
+    assert D.main(["--out", str(run), "--resume", "--epochs", "9", "--init-from", "x"]) == 2
+    err = capsys.readouterr().err
+    assert "would change it: --epochs 9, --init-from" in err and len(err.strip().splitlines()) == 1
+    assert D.main(["--resume"]) == 2
+    assert "--resume needs --out" in capsys.readouterr().err

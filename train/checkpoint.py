@@ -151,7 +151,10 @@ def verify(step_dir: Path, items=None) -> bool:
     return True
 
 
-def _step_dirs(directory: Path) -> list[Path]:
+def step_dirs(directory: Path) -> list[Path]:
+    """The step directories of a checkpoint folder, oldest first ([] when it does not exist)."""
+    if not directory.is_dir():
+        return []
     return sorted((p for p in directory.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name))
 
 
@@ -165,7 +168,7 @@ def resolve(path: str | os.PathLike) -> Path:
     if (p / CKPT_DIR).is_dir():
         p = p / CKPT_DIR
     if not (p / "params").exists():
-        steps = _step_dirs(p)
+        steps = step_dirs(p)
         if not steps:
             raise CheckpointError(f"no checkpoint at {p}: no step directories and no params/ inside")
         p = steps[-1]
@@ -180,7 +183,7 @@ def latest_step_dir(run_dir: str | os.PathLike) -> Path | None:
     directory = Path(run_dir) / CKPT_DIR
     if not directory.is_dir():
         return None
-    steps = _step_dirs(directory)
+    steps = step_dirs(directory)
     return steps[-1] if steps else None
 
 
@@ -189,7 +192,7 @@ def newest_valid_step(run_dir: str | os.PathLike) -> tuple[Path | None, list[tup
     skipped as corrupt, newest first, each with the reason)."""
     directory = Path(run_dir) / CKPT_DIR
     skipped = []
-    for step_dir in reversed(_step_dirs(directory) if directory.is_dir() else []):
+    for step_dir in reversed(step_dirs(directory)):
         try:
             verify(step_dir)
             return step_dir, skipped

@@ -17,17 +17,22 @@ why the data is collected in training semantics and what the optional knobs are 
 Outputs in `--out` (default runs/distill-s<seed>, or runs/distill-ppo-s<seed> with
 --init-from): `ckpt/` the best parameters by held-out loss (of the last training phase),
 `last/` the final parameters and optimiser state, `curve.csv` and `curve.png`,
-`summary.json`. The checkpoints name their task ("all"), so train/evaluate.py and
-`ppo.py --init-from` read them. Ctrl-C / SIGTERM stop after the current epoch with `last/`
-saved (exit 130 / 143); a distillation run is not resumable.
+`summary.json`, `rounds/` each finished round's best (the next DAgger round's player). The
+checkpoints name their task ("all"), so train/evaluate.py and `ppo.py --init-from` read them.
+`last/` is also written every `--ckpt-minutes` and when Ctrl-C / SIGTERM stop the run after the
+current epoch (exit 130 / 143); `--resume` continues from it bit for bit: the datasets are
+collected again from the same keys (and, for DAgger rounds, the saved players), then training
+goes on from the saved parameters, optimiser state, key and best-so-far.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -63,30 +68,60 @@ class Run:
     """The output folder of one distillation run (CSV, plot, checkpoints) and its loop over epochs."""
 
     def __init__(self, out: Path, cfg: DistillConfig, network: NetworkConfig, extra: dict, log, total_epochs: int = 0,
-                 tensorboard: bool = False):  # fmt: skip
+                 tensorboard: bool = False, resumed: ckpt.Checkpoint | None = None, ckpt_minutes: float = 5.0):  # fmt: skip
         self.out, self.cfg, self.network, self.extra, self.log = Path(out), cfg, network, extra, log
         self.folder = RunFolder(out, "[distill]", log=log, tensorboard=tensorboard)
-        self.folder.start_fresh(csv_names=("curve.csv",), also_refuse=("last",))
-        self.folder.write_config(self.config())
+        meta = {} if resumed is None else resumed.meta
+        if resumed is None:
+            self.folder.start_fresh(csv_names=("curve.csv",), also_refuse=("last",))
+            self.folder.write_config(self.config())
+        else:
+            self.folder.cut_csv("curve.csv", "samples_seen", meta["samples_seen"])
+            self._drop_saved_after(meta["round"] + meta["round_done"], meta["samples_seen"])
         self.curve = self.folder.csv("curve.csv", CSV_FIELDS, step="samples_seen")
         self.csv_path = self.curve.path
-        self.samples_seen = 0
-        self.loop = HostLoop("[distill]", total_epochs or math.inf, log=log)
+        self.samples_seen, self.wall0 = meta.get("samples_seen", 0), meta.get("wall_s", 0.0)
+        self.loop = HostLoop("[distill]", total_epochs or math.inf, done=meta.get("epochs_done", 0),
+                             ckpt_minutes=ckpt_minutes, log=log)  # fmt: skip
+        self.last_saved_at: int | None = meta.get("samples_seen")
 
     @property
     def wall_s(self) -> float:
-        return self.loop.elapsed_s
+        return self.wall0 + self.loop.elapsed_s
+
+    def _drop_saved_after(self, round_: int, samples_seen: int):
+        """A killed run may have saved a best (`ckpt/`) or a finished round (`rounds/`, from `round_` on) after
+        its `last/`; the resumed run redoes that work exactly and saves them again, so they go."""
+        if not self.folder.lead:
+            return
+        late = [p for p in ckpt.step_dirs(self.out / ckpt.CKPT_DIR) if int(p.name) > samples_seen]
+        late += [p for p in ckpt.step_dirs(self.out / "rounds") if int(p.name) >= round_]
+        for p in late:
+            shutil.rmtree(p)
 
     def config(self) -> dict:
         distill = dict(self.cfg.to_dict(), **self.extra)
         return dict(network=self.network.to_dict(), task="all", distill=distill)
 
-    def save(self, folder: str, params, meta: dict, opt_state=None, max_to_keep: int = 1) -> Path:
+    def save(self, folder: str, params, meta: dict, opt_state=None, max_to_keep: int = 1, run_state=None) -> Path:
         meta = dict(meta, samples_seen=self.samples_seen, wall_s=round(self.wall_s, 2), jax_version=jax.__version__)
-        return ckpt.save(self.out / folder, self.samples_seen, params, self.config(), meta, opt_state, max_to_keep)
+        return ckpt.save(self.out / folder, self.samples_seen, params, self.config(), meta, opt_state, max_to_keep,
+                         run_state=run_state)  # fmt: skip
 
     def write_row(self, row: dict):
         self.curve.write(row)
+
+    def save_last(self, params, opt_state, key, round_: int, epoch: int, best: dict, h_loss: float, h_agree: float,
+                  round_done: bool):  # fmt: skip
+        """`last/`: what `--resume` continues from (skipped when this epoch is already saved)."""
+        if self.last_saved_at == self.samples_seen:
+            return
+        meta = dict(round=round_, epoch=epoch, round_done=round_done, epochs_done=self.loop.done, key=np.asarray(jax.random.key_data(key)).tolist(),
+                    heldout_loss=h_loss, heldout_agreement=h_agree, best_loss=best["best_loss"],
+                    best_agreement=best["best_agreement"], best_epoch=best["best_epoch"])  # fmt: skip
+        run_state = dict(best=best["params"] if best["params"] is not None else params)  # the round's best so far
+        self.save("last", params, meta, opt_state=opt_state, run_state=run_state)
+        self.last_saved_at = self.samples_seen
 
 
 def _epoch_line(round_, epoch, epochs, m, h_loss, h_agree, lr, sps, improved) -> str:
@@ -98,12 +133,14 @@ def _epoch_line(round_, epoch, epochs, m, h_loss, h_agree, lr, sps, improved) ->
     )
 
 
-def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, round_: int, key) -> dict:
+def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, round_: int, key,
+        resumed: ckpt.Checkpoint | None = None) -> dict:  # fmt: skip
     """Train the learner for `epochs` on the device dataset; checkpoint the best by held-out loss.
 
     Returns {"params" (best), "last_params", "best_loss", "best_agreement", "best_epoch", "wall_s"}.
     Without a held-out split the training loss picks the best. A SIGINT / SIGTERM ends it after
-    the current epoch (`run.loop.stop_reason` says so)."""
+    the current epoch (`run.loop.stop_reason` says so). `resumed` (`last/` of this round) continues
+    after its epoch with its parameters, optimiser state and key, and the round's best from `ckpt/`."""
     cfg = run.cfg
     steps = train_rows.size // cfg.batch_size
     if steps == 0:
@@ -119,6 +156,13 @@ def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, rou
     t0 = time.perf_counter()
     h_loss = h_agree = float("nan")
     epoch = 0
+    if resumed is not None:
+        state = ckpt.load(run.out / "last", params_like=params, opt_state_like=opt_state, run_state_like=dict(best=params))
+        params, opt_state, m = state.params, state.opt_state, resumed.meta
+        epoch, h_loss, h_agree = m["epoch"], m["heldout_loss"], m["heldout_agreement"]
+        key = jax.random.wrap_key_data(jnp.asarray(m["key"], jnp.uint32))
+        best = dict(best_loss=m["best_loss"], best_agreement=m["best_agreement"], best_epoch=m["best_epoch"],
+                    params=state.run_state["best"])  # fmt: skip
     with run.loop:
         while epoch < epochs and run.loop.running():
             epoch += 1
@@ -153,9 +197,14 @@ def fit(run: Run, params, data: Dataset, train_rows, held_rows, epochs: int, rou
             run.log(_epoch_line(round_, epoch, epochs, m, h_loss, h_agree, lr, sps, improved))
             if epoch % 25 == 0 or epoch == epochs:
                 plot_curve(run.csv_path, run.out / "curve.png")
-    last = run.save("last", params, dict(round=round_, epoch=epoch, heldout_loss=h_loss, heldout_agreement=h_agree),
-                    opt_state=opt_state)  # fmt: skip
-    best.update(last_params=params, last_path=str(last), wall_s=time.perf_counter() - t0)
+            if run.loop.checkpoint_due() and epoch < epochs:
+                run.save_last(params, opt_state, key, round_, epoch, best, h_loss, h_agree, False)
+    if epoch == epochs and best["params"] is not None:  # the round is over: its best plays the next DAgger round
+        ckpt.save(run.out / "rounds", round_, best["params"], run.config(),
+                  dict(round=round_, best_loss=best["best_loss"], best_agreement=best["best_agreement"],
+                       best_epoch=best["best_epoch"]), max_to_keep=None)  # fmt: skip
+    run.save_last(params, opt_state, key, round_, epoch, best, h_loss, h_agree, epoch == epochs)
+    best.update(last_params=params, last_path=str(run.out / "last"), wall_s=time.perf_counter() - t0)
     return best
 
 
@@ -207,19 +256,24 @@ def _init_learner(cfg: DistillConfig, teachers: Teachers, init_from: str | None,
 
 def distill(
     cfg: DistillConfig, teacher_paths: dict[str, str], out: str | os.PathLike, init_from: str | None = None,
-    tensorboard: bool = False, log=print,
+    tensorboard: bool = False, log=print, resume: bool = False, ckpt_minutes: float = 5.0,
 ) -> dict:  # fmt: skip
     """The whole run: collect, train, and the DAgger rounds. Returns the summary (also written to
-    out/summary.json), with `stopped` and `exit_code` as train/ppo.py's `train`."""
+    out/summary.json), with `stopped` and `exit_code` as train/ppo.py's `train`. `resume` continues
+    the run in `out` from `last/` (the caller passes the saved config: `resumed_run`)."""
     out = Path(out)
     RunFolder(out, "[distill]", log=log, tensorboard=tensorboard).check_writable()  # fail before any work
     if init_from is not None:
         ckpt.resolve(init_from)
+    resumed = ckpt.load(out / "last") if resume else None
     teachers = load_teachers(teacher_paths)
-    params = _init_learner(cfg, teachers, init_from, log)
-    total_epochs = cfg.epochs + cfg.dagger_rounds * (cfg.dagger_epochs or cfg.epochs)
-    run = Run(out, cfg, teachers.network, dict(teachers=list(teachers.paths), init_from=init_from), log, total_epochs,
-              tensorboard)  # fmt: skip
+    params = _init_learner(cfg, teachers, init_from if resumed is None else None, log)
+    round_epochs = [cfg.epochs] + [cfg.dagger_epochs or cfg.epochs] * cfg.dagger_rounds
+    run = Run(out, cfg, teachers.network, dict(teachers=list(teachers.paths), init_from=init_from), log, sum(round_epochs),
+              tensorboard, resumed, ckpt_minutes)  # fmt: skip
+    if resumed is not None:
+        log(f"[distill] resuming {out} after round {resumed.meta['round']} epoch {resumed.meta['epoch']} "
+            f"(the datasets are collected again from their keys)")  # fmt: skip
     for kind, path, w in zip(KIND_NAMES, teachers.paths, cfg.kind_weights):
         log(f"[distill] teacher {kind}: {path}" + (f" (KL weight {w:g})" if w != 1.0 else ""))
     k_collect, k_split, k_fit, k_dagger = jax.random.split(jax.random.key(cfg.seed), 4)
@@ -237,8 +291,8 @@ def distill(
                              heldout_samples=int(held_rows.size)),
         rounds=[],
     )  # fmt: skip
-    result = fit(run, params, data, train_rows, held_rows, cfg.epochs, 0, k_fit)
-    summary["rounds"].append(_round_summary(0, result, len(data), None))
+    result = _round(run, params, data, train_rows, held_rows, round_epochs, 0, k_fit, resumed, None)
+    summary["rounds"].append(result["summary"])
 
     for r in range(1, cfg.dagger_rounds + 1):
         if run.loop.stop_reason is not None:
@@ -254,9 +308,23 @@ def distill(
         held_rows = np.concatenate([held_rows, new_held + len(data)])
         data = concat_datasets([data, new])
         log(f"[distill] aggregated: {len(data):,} samples ({train_rows.size:,} train, {held_rows.size:,} held-out)")
-        result = fit(run, result["params"], data, train_rows, held_rows, cfg.dagger_epochs or cfg.epochs, r, k_f)
-        summary["rounds"].append(_round_summary(r, result, len(data), stats))
+        result = _round(run, result["params"], data, train_rows, held_rows, round_epochs, r, k_f, resumed, stats)
+        summary["rounds"].append(result["summary"])
     return _finish(run, summary)
+
+
+def _round(run: Run, params, data, train_rows, held_rows, round_epochs, r: int, key, resumed, stats) -> dict:
+    """Round `r`'s training; on a resumed run, a round `last/` is past comes from `rounds/<r>` (no training),
+    the round it is in continues after its epoch."""
+    at = None if resumed is None else (resumed.meta["round"], resumed.meta["round_done"])
+    if at is not None and (r < at[0] or (r == at[0] and at[1])):
+        done = ckpt.load(run.out / "rounds" / str(r), params_like=params)
+        result = dict(done.meta, params=done.params, wall_s=0.0)
+    else:
+        result = fit(run, params, data, train_rows, held_rows, round_epochs[r], r, key,
+                     resumed if at is not None and r == at[0] else None)  # fmt: skip
+    result["summary"] = _round_summary(r, result, len(data), stats)
+    return result
 
 
 def _finish(run: Run, summary: dict) -> dict:
@@ -266,7 +334,7 @@ def _finish(run: Run, summary: dict) -> dict:
                    stopped=run.loop.stop_reason, exit_code=run.loop.exit_code)  # fmt: skip
     (run.out / "summary.json").write_text(json.dumps(summary, indent=1))
     last = summary["rounds"][-1]
-    status = "done" if run.loop.stop_reason is None else f"stopped by {run.loop.stop_reason}"
+    status = "done" if run.loop.stop_reason is None else f"stopped by {run.loop.stop_reason} (--resume continues)"
     run.log(
         f"[distill] {status} in {run.wall_s:.0f} s: best held-out KL {last['best_loss']:.4f} "
         f"agreement {last['best_agreement']:.3f} (round {last['round']} epoch {last['best_epoch']}); "
@@ -314,6 +382,10 @@ def parse_args(argv=None) -> tuple[argparse.Namespace, list[cli.Flag]]:
                    "(3 unless --dagger-rounds says otherwise)")  # fmt: skip
     g.add_argument("--out", default=None, help="run directory (default: runs/distill[-ppo]-s<seed>)")
     g.add_argument("--json", default=None, metavar="PATH", help="also write the summary here")
+    g.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its last/ checkpoint with its saved config, teachers and "
+                        "init; other config flags are refused")  # fmt: skip
+    g.add_argument("--ckpt-minutes", type=float, default=5.0, help="minutes between last/ checkpoints (default: 5)")
     g.add_argument("--tensorboard", action="store_true", help="also write the CSV's scalars to <out>/tb/ (the tb extra)")
     return p.parse_args(argv), flags
 
@@ -323,14 +395,34 @@ def config_from_args(args: argparse.Namespace, flags: list[cli.Flag]) -> Distill
     return cli.config_from_flags(DistillConfig, args, flags, **rounds)
 
 
+def resumed_run(out: Path, args: argparse.Namespace, flags: list[cli.Flag]) -> tuple[DistillConfig, dict, str | None]:
+    """The saved (config, teachers, init_from) of the run in `out` for --resume; a flag that would change
+    them is a ValueError."""
+    saved = ckpt.load(out / "last").config.get("distill")
+    if saved is None:
+        raise ValueError(f"--resume: {out} is not a train/distill.py run (its last/ checkpoint has no distill config)")
+    fields = {f.name for f in dataclasses.fields(DistillConfig)}
+    cfg = DistillConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items() if k in fields})
+    changed = cli.conflicts(args, flags, cfg) + [f"--{n.replace('_', '-')}" for n in ("teachers", "init_from", "dagger")
+                                                  if getattr(args, n)]  # fmt: skip
+    if changed:
+        raise ValueError(f"--resume continues {out} with its saved config; these flags would change it: {', '.join(changed)}")
+    return cfg, dict(zip(KIND_NAMES, saved["teachers"])), saved.get("init_from")
+
+
 def main(argv=None) -> int:
     """Exit codes: 0 done, 1 non-finite loss, 2 bad input, 130 / 143 stopped by SIGINT / SIGTERM."""
     args, flags = parse_args(argv)
     try:
-        cfg = config_from_args(args, flags)
-        teachers = parse_teachers(args.teachers)
-        out = args.out or f"runs/distill{'-ppo' if args.init_from else ''}-s{cfg.seed}"
-        summary = distill(cfg, teachers, out, init_from=args.init_from, tensorboard=args.tensorboard)
+        if args.resume:
+            if args.out is None:
+                raise ValueError("--resume needs --out, the run folder to continue")
+            cfg, teachers, init_from = resumed_run(Path(args.out), args, flags)
+        else:
+            cfg, teachers, init_from = config_from_args(args, flags), parse_teachers(args.teachers), args.init_from
+        out = args.out or f"runs/distill{'-ppo' if init_from else ''}-s{cfg.seed}"
+        summary = distill(cfg, teachers, out, init_from=init_from, tensorboard=args.tensorboard, resume=args.resume,
+                          ckpt_minutes=args.ckpt_minutes)  # fmt: skip
     except (ckpt.CheckpointError, ValueError, FloatingPointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1 if isinstance(e, FloatingPointError) else EXIT_USAGE
