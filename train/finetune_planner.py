@@ -59,8 +59,8 @@ class FinetuneConfig:
     """One fine-tuning run."""
 
     base: str = cli.config_field("smollm2", "base GGUF model: a path, or smollm2 for the embedded model")
-    examples: int = cli.config_field(2400, "training examples (distinct scenes)")
-    epochs: int = cli.config_field(1, "passes over the training examples")
+    examples: int = cli.config_field(2600, "training examples (distinct scenes)")
+    epochs: int = cli.config_field(2, "passes over the training examples")
     heldout: int = cli.config_field(160, "held-out scenes for the periodic eval (other seeds)")
     one_step_share: float = cli.config_field(0.3, "share of one-step plans among the training and held-out scenes")
     all_kinds_share: float = cli.config_field(0.35, "share of scenes whose mission is any subtask (the rest: go to goal)")
@@ -70,7 +70,7 @@ class FinetuneConfig:
     weight_decay: float = cli.config_field(0.0, "AdamW weight decay on the LoRA parameters")
     lora_rank: int = cli.config_field(16, "LoRA rank")
     lora_alpha: float = cli.config_field(32.0, "LoRA alpha (the update is scaled by alpha / rank)")
-    lora_layers: int = cli.config_field(8, "LoRA on the upper N blocks (the blocks below run without gradient)")
+    lora_layers: int = cli.config_field(10, "LoRA on the upper N blocks (the blocks below run without gradient)")
     lora_targets: str = cli.config_field("q,k,v,o,gate,up,down", "the linears that get adapters, comma-separated")
     eval_every: int = cli.config_field(50, "held-out eval every N steps")
     seed: int = cli.config_field(1, "scene and initialisation seed (the held-out scenes use seed + 1000)")
