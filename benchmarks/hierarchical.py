@@ -114,6 +114,7 @@ class BenchConfig:
     cache_dir: str | None = None
     no_cache: bool = False
     no_gif: bool = False
+    adapter: str = "none"  # the published rows are the base model's (see --adapter)
 
     def __post_init__(self):
         if self.episodes <= 0:
@@ -199,9 +200,10 @@ def load_llm(model: str | None, cfg: BenchConfig):
     from planner.llama import LlamaConfig, LlamaCppPlanner
 
     cache = None if cfg.no_cache else PlanCache(cfg.cache_dir)
-    planner = LlamaCppPlanner(LlamaConfig(model=model, n_threads=cfg.threads, decoder=cfg.decoder), cache=cache)
+    config = LlamaConfig(model=model, n_threads=cfg.threads, decoder=cfg.decoder, adapter=cfg.adapter)
+    planner = LlamaCppPlanner(config, cache=cache)
     planner.warm_up()
-    print(f"# planner model {planner.model_path.name}: load {planner.load_s:.2f} s, warm-up {planner.warm_s:.2f} s, "
+    print(f"# planner model {planner.model_label}: load {planner.load_s:.2f} s, warm-up {planner.warm_s:.2f} s, "
           f"decoder {cfg.decoder}, {cfg.threads} thread(s)", flush=True)  # fmt: skip
     return planner
 
@@ -309,6 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache-dir", default=None, help="plan cache directory (default ~/.cache/jaxgrid-planner/plans)")
     p.add_argument("--no-cache", action="store_true", help="decode every LLM plan (no disk cache)")
     p.add_argument("--no-gif", action="store_true", help="skip the GIFs")
+    p.add_argument("--adapter", default="none", metavar="PATH|default|none",
+                   help="LoRA adapter for the embedded model: none (default: the base model, as the published "
+                        "Table 10 rows), default (the committed planner/data/adapters one) or a GGUF path")
     return p
 
 

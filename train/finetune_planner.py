@@ -407,7 +407,8 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
         if loop.done > done:
             if not last_eval or loop.stop_reason is not None:
                 run_eval(loop.done, wall0 + loop.elapsed_s)
-            save(loop.done, wall0 + loop.elapsed_s)
+            if loop.final_save_due(done):  # not when a periodic checkpoint just saved this step
+                save(loop.done, wall0 + loop.elapsed_s)
         exit_code = loop.exit_code
         finished = loop.done
     folder.close()
