@@ -69,24 +69,13 @@ def resolve_model(model: str | Path | None) -> Path:
         return embedded_model_path()
     if str(model).startswith(HUB_PREFIX):
         model = hub_model_path(str(model))
-    path = Path(model).expanduser()
-    if not path.exists():
-        raise ModelError(f"model file {str(path)!r} does not exist (give a .gguf path, or 'smollm2' for the embedded model)")
-    if not path.is_file():
-        raise ModelError(f"model path {str(path)!r} is not a file")
-    try:
-        with path.open("rb") as handle:
-            magic = handle.read(4)
-    except OSError as err:
-        raise ModelError(f"model file {str(path)!r} cannot be read: {err.strerror}") from None
-    if magic != GGUF_MAGIC:
-        raise ModelError(f"model file {str(path)!r} is not a GGUF file (it does not start with 'GGUF')")
-    return path.resolve()
+    return _check_gguf(Path(model).expanduser(), "model", missing_hint=" (give a .gguf path, or 'smollm2' for the embedded model)")
 
 
-def _check_gguf(path: Path, what: str) -> Path:
+def _check_gguf(path: Path, what: str, missing_hint: str = "") -> Path:
+    """`path` resolved, or a ModelError naming `what` when it is missing, not a file, unreadable or not GGUF."""
     if not path.exists():
-        raise ModelError(f"{what} file {str(path)!r} does not exist")
+        raise ModelError(f"{what} file {str(path)!r} does not exist{missing_hint}")
     if not path.is_file():
         raise ModelError(f"{what} path {str(path)!r} is not a file")
     try:
