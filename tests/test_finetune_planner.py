@@ -1,4 +1,4 @@
-"""train/finetune_planner.py: batches score exactly the plan tokens, the prompt is the backend's, the CLI refuses bad input.
+"""finetune_planner.py, planner_data.py: batches score the plan tokens, the prompt is the backend's, bad input refused.
 
 The model-free parts run everywhere; the tokenizer tests skip without llama-cpp-python or the embedded model.
 """
@@ -7,13 +7,14 @@ import numpy as np
 import pytest
 
 from train import finetune_planner as ft
+from train import planner_data
 from planner_llama_helpers import embedded_model_or_skip
 
 
 def test_pad_batch_scores_only_the_answer_tokens_at_the_positions_that_predict_them():
-    a = ft.Encoded(prompt=(5, 6, 7), answer=(8, 9, 2), steps=1)
-    b = ft.Encoded(prompt=tuple(range(10, 50)), answer=tuple(range(60, 80)), steps=3)
-    batch = ft.pad_batch([a, b], batch_size=3)
+    a = planner_data.Encoded(prompt=(5, 6, 7), answer=(8, 9, 2), steps=1)
+    b = planner_data.Encoded(prompt=tuple(range(10, 50)), answer=tuple(range(60, 80)), steps=3)
+    batch = planner_data.pad_batch([a, b], batch_size=3)
     assert batch["tokens"].shape == (3, 64) and batch["where"].shape == (3, 32)  # 60 -> 64, 20 -> 32
     for row, e in enumerate((a, b)):
         n = len(e.answer)
@@ -28,13 +29,13 @@ def test_pad_batch_scores_only_the_answer_tokens_at_the_positions_that_predict_t
 
 def test_length_sorted_keeps_every_example_once_and_groups_similar_lengths():
     lengths = np.random.default_rng(0).integers(50, 250, 100)
-    batches = ft.epoch_batches(100, 8, seed=3, epoch=0)
-    sorted_batches = ft.length_sorted(batches, lengths, 8)
+    batches = planner_data.epoch_batches(100, 8, seed=3, epoch=0)
+    sorted_batches = planner_data.length_sorted(batches, lengths, 8)
     assert sorted(np.concatenate(sorted_batches)) == list(range(100))
     spread = lambda bs: np.mean([np.ptp(lengths[b]) for b in bs])  # noqa: E731
     assert spread(sorted_batches) < spread(batches) / 3
-    assert [b.tolist() for b in ft.epoch_batches(100, 8, 3, 0)] == [b.tolist() for b in batches]  # a function of the seed
-    assert ft.epoch_batches(100, 8, 3, 1)[0].tolist() != batches[0].tolist()  # each epoch reshuffles
+    assert [b.tolist() for b in planner_data.epoch_batches(100, 8, 3, 0)] == [b.tolist() for b in batches]  # a function of the seed
+    assert planner_data.epoch_batches(100, 8, 3, 1)[0].tolist() != batches[0].tolist()  # each epoch reshuffles
 
 
 def test_config_refuses_bad_values():
@@ -76,7 +77,7 @@ def test_training_prompt_is_the_backends_compact_prompt():
 
     tok = gm.tokenizer(path)
     scene = paper_scenes()[12]
-    e = ft.encode(tok, scene.text, scene.expected)
+    e = planner_data.encode(tok, scene.text, scene.expected)
     assert list(e.prompt) == chat_tokens(tok, compact_messages(scene.text))
     text = tok.detokenize(list(e.prompt), special=True).decode()
     assert text.startswith(f"<|im_start|>system\n{COMPACT_SYSTEM}<|im_end|>") and text.endswith("<|im_start|>assistant\n")
@@ -90,25 +91,36 @@ def test_labelled_scenes_have_the_shares_and_skip_excluded_texts(monkeypatch):
     from planner.scene_io import canonical_text, parse_scene
     from planner.symbolic import shortest_plan
 
-    monkeypatch.setattr(ft, "GENERATOR_BATCH", 256)
-    first = ft.labelled_scenes(20, seed=5, one_step_share=0.25, all_kinds_share=0.5, exclude=set())
+    monkeypatch.setattr(planner_data, "GENERATOR_BATCH", 256)
+    first = planner_data.labelled_scenes(20, seed=5, one_step_share=0.25, all_kinds_share=0.5, exclude=set())
     assert len(first) == 20 and len({canonical_text(t) for t, _ in first}) == 20
     assert sum(len(p) == 1 for _, p in first) == 4  # round(10 * 0.25) per world (Python rounds 2.5 to 2)
     assert all(shortest_plan(parse_scene(t)) == p for t, p in first[:5])
     exclude = {canonical_text(t) for t, _ in first[:10]}
-    again = ft.labelled_scenes(20, seed=5, one_step_share=0.25, all_kinds_share=0.5, exclude=exclude)
+    again = planner_data.labelled_scenes(20, seed=5, one_step_share=0.25, all_kinds_share=0.5, exclude=exclude)
     assert not {canonical_text(t) for t, _ in again} & {canonical_text(t) for t, _ in first[:10]}
 
 
-@pytest.mark.slow  # loads the embedded model, generates scenes, compiles the step and the eval twice (minutes)
+def _paper_pairs(n, seed, *_args, **_kw):
+    """Stand-in for labelled_scenes (tested above): n paper scenes and their plans, the held-out seed's from the end."""
+    from planner.paper import paper_scenes
+
+    scenes = paper_scenes()[::-1] if seed > 1000 else paper_scenes()
+    return [(s.text, tuple(s.expected)) for s in scenes[:n]]
+
+
+@pytest.mark.slow  # compiles the step and the eval of a 4-block model twice (~20 s)
 def test_a_tiny_run_writes_its_folder_refuses_a_rerun_and_resumes(tmp_path, monkeypatch, capsys):
-    embedded_model_or_skip()
+    source = embedded_model_or_skip()
     pytest.importorskip("gguf")
-    monkeypatch.setattr(ft, "GENERATOR_BATCH", 256)
-    monkeypatch.setattr(ft, "BENCHMARK_SCENES", 16)
+    from planner_llama_helpers import tiny_llama_gguf
+
+    base = tiny_llama_gguf(tmp_path / "tiny.gguf", source)  # the embedded model's tokenizer, 4 random blocks
+    monkeypatch.setattr(ft, "labelled_scenes", _paper_pairs)
+    monkeypatch.setattr(ft, "excluded_texts", set)
     out = tmp_path / "run"
-    flags = ["--out", str(out), "--examples", "8", "--heldout", "4", "--batch-size", "4", "--lora-layers", "2",
-             "--lora-rank", "2", "--lora-targets", "q,down", "--eval-every", "1"]  # fmt: skip
+    flags = ["--base", str(base), "--out", str(out), "--examples", "8", "--heldout", "4", "--batch-size", "4",
+             "--lora-layers", "2", "--lora-rank", "2", "--lora-targets", "q,down", "--eval-every", "1"]  # fmt: skip
     assert ft.main(flags + ["--steps", "1"]) == 0
     for name in ("config.json", "curve.csv", "eval.csv", "adapter.gguf", "ckpt/1"):
         assert (out / name).exists(), name
@@ -120,4 +132,4 @@ def test_a_tiny_run_writes_its_folder_refuses_a_rerun_and_resumes(tmp_path, monk
     import gguf
 
     names = sorted(t.name for t in gguf.GGUFReader(str(out / "adapter.gguf")).tensors)
-    assert names == sorted(f"blk.{i}.{n}.weight.lora_{p}" for i in (28, 29) for n in ("attn_q", "ffn_down") for p in "ab")
+    assert names == sorted(f"blk.{i}.{n}.weight.lora_{p}" for i in (2, 3) for n in ("attn_q", "ffn_down") for p in "ab")

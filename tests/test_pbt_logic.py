@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from train import distributed, pbt
+from train import distributed, pbt, pbt_search
 from train.pbt import CONTINUOUS, HYPER_FIELDS, SEARCH_SPACE, Choice, Hyperparams, Range
 from train.ppo_config import PPOConfig
 from train.ppo_update import RECENT, Runner
@@ -178,7 +178,7 @@ def test_a_score_waits_for_recent_episodes_of_the_agent_itself():
     ret[3, :-1], ret[3, -1] = 0.9, 0.0  # the slots are full: only the count says they are old
     count = np.array([RECENT, RECENT - 1, 0, 1])
     start = np.array([0.7, 0.45, 0.25, 0.5])  # 1 and 2: their donors' scores at the copy
-    scores = pbt.gated_scores(ret, count, start)
+    scores = pbt_search.gated_scores(ret, count, start)
     np.testing.assert_allclose(scores, [0.4, 0.45, 0.25, 0.5], rtol=1e-6)
 
 

@@ -4,11 +4,8 @@
     python train/finetune_planner.py --out runs/planner-lora --resume     # continue a stopped run
     python train/finetune_planner.py --out runs/x --examples 64 --steps 4 # a smoke run
 
-Data: complex scenes from jaxgrid's generator (1-4 rooms, locked doors, keys in boxes, decoy
-doors; "go to goal" worlds and worlds of every subtask kind), labelled by the symbolic planner
-(`planner.symbolic.shortest_plan`), one-step scenes kept at `one_step_share` (the generator
-makes ~80% of them). Scenes whose text equals a held-out, benchmark or paper scene are dropped,
-so the paper's 15 scenes and benchmarks/planner.py's generated set (seed 0) are never trained on.
+Data (train/planner_data.py): generated complex scenes labelled by the symbolic planner, none of
+them a paper scene or one of benchmarks/planner.py's generated set (seed 0).
 
 Model: the GGUF base read and dequantised by planner/gguf_model.py, frozen; LoRA on the
 `lora_targets` linears of the upper `lora_layers` blocks. The blocks below carry no adapter,
@@ -45,13 +42,12 @@ import optax
 
 from train import checkpoint as ckpt
 from train import cli, curves
+from train.planner_data import (BENCHMARK_SEED, Encoded, encode, epoch_batches, excluded_texts, labelled_scenes,
+                                length_sorted, pad_batch)
 from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
 
 TAG = "[finetune]"
-SEQ_MULTIPLE, ANSWER_MULTIPLE = 32, 16
 ADAPTER_FILE = "adapter.gguf"
-BENCHMARK_SEED, BENCHMARK_SCENES = 0, 1000  # benchmarks/planner.py's generated set (seed 0): never trained on
-GENERATOR_BATCH = 2000  # scenes drawn per generator call while filling the shares
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +88,11 @@ class FinetuneConfig:
     def steps(self) -> int:
         return self.epochs * math.ceil(self.examples / self.batch_size)
 
+    def lr_schedule(self):
+        """Linear warm-up to `lr`, cosine decay to 10% of it at the last step."""
+        return optax.warmup_cosine_decay_schedule(0.0, self.lr, max(self.warmup_steps, 1),
+                                                  max(self.steps, self.warmup_steps + 1), self.lr * 0.1)  # fmt: skip
+
     def lora_spec(self):
         from planner.gguf_model import LoraSpec
 
@@ -99,150 +100,16 @@ class FinetuneConfig:
         return LoraSpec(rank=self.lora_rank, alpha=self.lora_alpha, n_layers=self.lora_layers, targets=targets)
 
 
-# --- data ---------------------------------------------------------------------------------
-
-
-def world_params():
-    """The two worlds scenes come from: go-to-goal complex missions, and every subtask kind behind locked doors."""
-    import jaxgrid
-
-    goal = jaxgrid.params_for_task("complex", room_counts=(1, 2, 3, 4), decoy_doors=True)
-    kinds = jaxgrid.EnvParams(room_counts=(1, 2, 3, 4), all_doors_open=False, decoy_doors=True)
-    return goal, kinds
-
-
-def generated_scenes(params, seed: int, n: int) -> list:
-    """The first `n` scenes (`jaxgrid.scene.Scene`) the generator makes from `PRNGKey(seed)` split n ways."""
-    import jaxgrid
-    from jaxgrid.scene import scene_from_state
-
-    keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    states = jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda k: jaxgrid.generate(k, params)))(keys))
-    return [scene_from_state(jax.tree.map(lambda x: x[i], states)) for i in range(n)]
-
-
-def excluded_texts() -> set[str]:
-    """Canonical texts never trained on: the paper's scenes and benchmarks/planner.py's generated set."""
-    import jaxgrid
-    from jaxgrid.scene import scene_text
-    from planner.paper import paper_scenes
-    from planner.scene_io import canonical_text
-
-    out = {canonical_text(p.text) for p in paper_scenes()}
-    bench = generated_scenes(jaxgrid.params_for_task("complex"), BENCHMARK_SEED, BENCHMARK_SCENES)
-    return out | {canonical_text(scene_text(s)) for s in bench}
-
-
-def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: float, exclude: set[str]) -> list[tuple[str, tuple]]:
-    """`n` distinct (scene text, shortest plan) pairs, with the asked shares of one-step plans and of
-    any-subtask worlds; texts in `exclude` are skipped (and every chosen text is added to it)."""
-    from jaxgrid.scene import scene_text
-    from planner.scene_io import canonical_text
-    from planner.symbolic import shortest_plan
-
-    goal, kinds = world_params()
-    want = {}
-    n_kinds = round(n * all_kinds_share)
-    for world, count in (("kinds", n_kinds), ("goal", n - n_kinds)):
-        one = round(count * one_step_share)
-        want[world, True], want[world, False] = one, count - one
-    got = {k: [] for k in want}
-    rounds = 0
-    while any(len(got[k]) < want[k] for k in want):
-        for world, params in (("goal", goal), ("kinds", kinds)):
-            if all(len(got[world, one]) >= want[world, one] for one in (True, False)):
-                continue
-            for scene in generated_scenes(params, seed * 1_000_003 + rounds * 2 + (world == "kinds"), GENERATOR_BATCH):
-                plan = shortest_plan(scene)
-                text = scene_text(scene)
-                key = canonical_text(text)
-                bucket = (world, plan is not None and len(plan) == 1)
-                if plan is None or key in exclude or len(got[bucket]) >= want[bucket]:
-                    continue
-                exclude.add(key)
-                got[bucket].append((text, plan))
-        rounds += 1
-        if rounds > 200:
-            raise RuntimeError(f"could not draw {n} distinct scenes with these shares")
-    out = [pair for k in want for pair in got[k]]
-    order = np.random.default_rng(seed).permutation(len(out))
-    return [out[i] for i in order]
-
-
-@dataclasses.dataclass(frozen=True)
-class Encoded:
-    """One example as token ids: the prompt (compact chat) and the answer (plan lines + end of turn)."""
-
-    prompt: tuple[int, ...]
-    answer: tuple[int, ...]
-    steps: int
-
-
-def encode(tok, text: str, plan: tuple) -> Encoded:
-    from planner.base import format_plan
-    from planner.llama import chat_tokens
-    from planner.prompt import compact_messages
-
-    prompt = chat_tokens(tok, compact_messages(text))
-    answer = tok.tokenize(format_plan(plan).encode("utf-8"), add_bos=False, special=False) + [tok.token_eos()]
-    return Encoded(tuple(prompt), tuple(answer), len(plan))
-
-
-def _round_up(n: int, multiple: int) -> int:
-    return -(-n // multiple) * multiple
-
-
-def pad_batch(examples: list[Encoded], batch_size: int) -> dict:
-    """Arrays of one batch, right-padded: tokens (B, T) (prompt + answer), `where` (B, A) the positions whose
-    next-token logits are scored, `target` (B, A), `mask` (B, A); T and A rounded up to fixed multiples.
-    A short last batch is filled with masked copies of its first example (the shape stays a bucket's)."""
-    lengths = [len(e.prompt) + len(e.answer) for e in examples]
-    t = _round_up(max(lengths), SEQ_MULTIPLE)
-    a = _round_up(max(len(e.answer) for e in examples), ANSWER_MULTIPLE)
-    tokens = np.zeros((batch_size, t), np.int32)
-    where = np.zeros((batch_size, a), np.int32)
-    target = np.zeros((batch_size, a), np.int32)
-    mask = np.zeros((batch_size, a), np.float32)
-    for row in range(batch_size):
-        e = examples[row] if row < len(examples) else examples[0]
-        seq = e.prompt + e.answer
-        tokens[row, : len(seq)] = seq
-        n = len(e.answer)
-        where[row, :n] = np.arange(len(e.prompt) - 1, len(e.prompt) - 1 + n)
-        target[row, :n] = e.answer
-        mask[row, :n] = 1.0 if row < len(examples) else 0.0
-    return dict(tokens=tokens, where=where, target=target, mask=mask)
-
-
-def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
-    """Example indices of one epoch's batches: a fresh shuffle, each chunk of 16 batches sorted by index
-    length order later (`length_sorted`), so a batch holds examples of similar length."""
-    order = np.random.default_rng([seed, epoch]).permutation(n)
-    return [order[i : i + batch_size] for i in range(0, n, batch_size)]
-
-
-def length_sorted(batches: list[np.ndarray], lengths: np.ndarray, batch_size: int, chunk: int = 16) -> list[np.ndarray]:
-    """Within every run of `chunk` batches, regroup the examples by length (less padding, same examples
-    per step), keeping the chunks' order so the schedule stays a function of the seed."""
-    out = []
-    for i in range(0, len(batches), chunk):
-        ids = np.concatenate(batches[i : i + chunk])
-        ids = ids[np.argsort(lengths[ids], kind="stable")]
-        out += [ids[j : j + batch_size] for j in range(0, len(ids), batch_size)]
-    return out
-
-
 # --- the model's jitted pieces ------------------------------------------------------------
 
 
-def make_functions(hp, spec, cfg: FinetuneConfig, total_steps: int):
+def make_functions(hp, spec, cfg: FinetuneConfig):
     """(optimizer, train_step, eval_batch): the jitted core. The frozen weights are arguments, not constants."""
     from planner import gguf_model as gm
 
     start = gm.lora_start(hp, spec)
     scale = spec.alpha / spec.rank
-    schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup_steps, 1), max(total_steps, cfg.warmup_steps + 1), cfg.lr * 0.1)
-    optimizer = optax.adamw(schedule, weight_decay=cfg.weight_decay)
+    optimizer = optax.adamw(cfg.lr_schedule(), weight_decay=cfg.weight_decay)
 
     def upper_input(frozen, tokens):
         positions = jnp.broadcast_to(jnp.arange(tokens.shape[1]), tokens.shape)
@@ -311,57 +178,87 @@ CURVE_FIELDS = ("step", "examples", "wall_s", "examples_per_s", "loss", "lr")
 EVAL_FIELDS = ("step", "examples", "wall_s", "exact", "exact_one", "exact_multi", "loss")
 
 
+@dataclasses.dataclass
+class Prepared:
+    """What a run trains on: the base model, its tokenizer and the encoded examples."""
+
+    base: Path
+    hp: object
+    params: dict
+    data: list[Encoded]
+    heldout: list[Encoded]
+
+
+def prepare(cfg: FinetuneConfig, log=print) -> Prepared:
+    """Load the base model and draw, label and encode the held-out and training scenes (disjoint texts)."""
+    from planner import gguf_model as gm
+    from planner.models import resolve_model
+
+    t0 = time.perf_counter()
+    base = resolve_model(None if cfg.base in ("smollm2", "") else cfg.base)
+    hp, params = gm.load_gguf(base)
+    tok = gm.tokenizer(base)
+    spec = cfg.lora_spec()
+    gm.lora_start(hp, spec)  # refuse more LoRA layers than the model has, before any data work
+    exclude = excluded_texts()
+    heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, cfg.one_step_share, cfg.all_kinds_share, exclude)
+    train_pairs = labelled_scenes(cfg.examples, cfg.seed, cfg.one_step_share, cfg.all_kinds_share, exclude)
+    out = Prepared(base, hp, params, [encode(tok, t, p) for t, p in train_pairs], [encode(tok, t, p) for t, p in heldout_pairs])
+    lengths = np.array([len(e.prompt) + len(e.answer) for e in out.data])
+    plan_lengths = np.bincount([e.steps for e in out.data])
+    log(f"{TAG} {base.name}: {hp.n_layer} blocks, LoRA rank {spec.rank} on {','.join(spec.targets)} of the upper "
+        f"{spec.n_layers}; {len(out.data)} training scenes (plan lengths {dict((i, int(c)) for i, c in enumerate(plan_lengths) if c)}), "
+        f"{len(out.heldout)} held-out; tokens per example {int(lengths.mean())} mean, {int(lengths.max())} max; "
+        f"ready in {time.perf_counter() - t0:.0f} s")  # fmt: skip
+    return out
+
+
+def step_schedule(cfg: FinetuneConfig, data: list[Encoded]) -> list[np.ndarray]:
+    """Every step's example indices, all epochs: a function of the seed, so a resumed run takes the same batches."""
+    lengths = np.array([len(e.prompt) + len(e.answer) for e in data])
+    return [b for epoch in range(cfg.epochs)
+            for b in length_sorted(epoch_batches(len(data), cfg.batch_size, cfg.seed, epoch), lengths, cfg.batch_size)]  # fmt: skip
+
+
+def _fresh_or_resumed(folder: RunFolder, resume: bool, lora, opt_state, config: dict, log):
+    """(lora, opt_state, step, wall seconds) to continue from: the newest checkpoint with the CSVs cut to
+    it, or the fresh start with a new folder."""
+    if not resume:
+        folder.start_fresh(csv_names=("curve.csv", "eval.csv"))
+        folder.write_config(config)
+        return lora, opt_state, 0, 0.0
+    restored = ckpt.load(folder.resume_step(), params_like=lora, opt_state_like=opt_state)
+    done = int(restored.meta["step"])
+    folder.cut_csv("curve.csv", "step", done)
+    folder.cut_csv("eval.csv", "step", done)
+    log(f"{TAG} resumed from {restored.path} at step {done}")
+    return restored.params, restored.opt_state, done, float(restored.meta.get("wall_s", 0.0))
+
+
 def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None = None, time_limit_s: float | None = None,
           ckpt_minutes: float = 5.0, log=print, command: str = "") -> dict:  # fmt: skip
     """Fine-tune and write `<out>/adapter.gguf`; `steps` stops early (a smoke run), `time_limit_s` stops
     resumably. Returns the last eval and where the adapter is."""
     from planner import gguf_model as gm
-    from planner.models import resolve_model
 
     folder = RunFolder(out, TAG, log=log)
     folder.check_writable()
-    base = resolve_model(None if cfg.base in ("smollm2", "") else cfg.base)
     spec = cfg.lora_spec()
     total = cfg.steps if steps is None else min(steps, cfg.steps)
-
-    t0 = time.perf_counter()
-    hp, params = gm.load_gguf(base)
-    tok = gm.tokenizer(base)
-    gm.lora_start(hp, spec)  # refuse more LoRA layers than the model has, before any data work
-    exclude = excluded_texts()
-    heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, cfg.one_step_share, cfg.all_kinds_share, exclude)
-    train_pairs = labelled_scenes(cfg.examples, cfg.seed, cfg.one_step_share, cfg.all_kinds_share, exclude)
-    heldout = [encode(tok, t, p) for t, p in heldout_pairs]
-    data = [encode(tok, t, p) for t, p in train_pairs]
-    lengths = np.array([len(e.prompt) + len(e.answer) for e in data])
-    plan_lengths = np.bincount([e.steps for e in data])
-    log(f"{TAG} {base.name}: {hp.n_layer} blocks, LoRA rank {spec.rank} on {','.join(spec.targets)} of the upper "
-        f"{spec.n_layers}; {len(data)} training scenes (plan lengths {dict((i, int(c)) for i, c in enumerate(plan_lengths) if c)}), "
-        f"{len(heldout)} held-out; tokens per example {int(lengths.mean())} mean, {int(lengths.max())} max; "
-        f"ready in {time.perf_counter() - t0:.0f} s")  # fmt: skip
-
-    frozen = frozen_weights(hp, params, spec)
-    del params
-    optimizer, train_step, eval_batch = make_functions(hp, spec, cfg, cfg.steps)
+    run = prepare(cfg, log)
+    hp = run.hp
+    frozen = frozen_weights(hp, run.params, spec)
+    run.params = {}
+    optimizer, train_step, eval_batch = make_functions(hp, spec, cfg)
     lora = gm.init_lora(jax.random.key(cfg.seed), hp, {"layers": {t: frozen["upper"][t] for t in spec.targets}}, spec)
     opt_state = optimizer.init(lora)
-    config = dict(network=dict(kind="gguf-lora", base=base.name, **dataclasses.asdict(spec)), finetune=dataclasses.asdict(cfg))
-    done, wall0 = 0, 0.0
-    if resume:
-        restored = ckpt.load(folder.resume_step(), params_like=lora, opt_state_like=opt_state)
-        lora, opt_state = restored.params, restored.opt_state
-        done, wall0 = int(restored.meta["step"]), float(restored.meta.get("wall_s", 0.0))
-        folder.cut_csv("curve.csv", "step", done)
-        folder.cut_csv("eval.csv", "step", done)
-        log(f"{TAG} resumed from {restored.path} at step {done}")
-    else:
-        folder.start_fresh(csv_names=("curve.csv", "eval.csv"))
-        folder.write_config(dict(config, command=command))
+    config = dict(network=dict(kind="gguf-lora", base=run.base.name, **dataclasses.asdict(spec)), finetune=dataclasses.asdict(cfg))
+    lora, opt_state, done, wall0 = _fresh_or_resumed(folder, resume, lora, opt_state, dict(config, command=command), log)
     curve = folder.csv("curve.csv", CURVE_FIELDS)
     evals = folder.csv("eval.csv", EVAL_FIELDS)
-    per_epoch = math.ceil(len(data) / cfg.batch_size)
-    schedule = [b for epoch in range(cfg.epochs)
-                for b in length_sorted(epoch_batches(len(data), cfg.batch_size, cfg.seed, epoch), lengths, cfg.batch_size)]  # fmt: skip
+    per_epoch = math.ceil(len(run.data) / cfg.batch_size)
+    schedule = step_schedule(cfg, run.data)
+    lr_at = cfg.lr_schedule()
     last_eval: dict = {}
 
     def save(step: int, wall: float):
@@ -372,7 +269,7 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
     def run_eval(step: int, wall: float):
         nonlocal last_eval
         t = time.perf_counter()
-        last_eval = evaluate(eval_batch, lora, frozen, heldout, cfg.batch_size)
+        last_eval = evaluate(eval_batch, lora, frozen, run.heldout, cfg.batch_size)
         evals.write(dict(step=step, examples=step * cfg.batch_size, wall_s=f"{wall:.1f}",
                          **{k: f"{v:.4f}" for k, v in last_eval.items()}))  # fmt: skip
         log(f"{TAG} eval at step {step}: exact {last_eval['exact']:.3f} (one-step {last_eval['exact_one']:.3f}, "
@@ -382,9 +279,8 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
     with HostLoop(TAG, total, done=done, time_limit_s=time_limit_s, ckpt_minutes=ckpt_minutes, log_seconds=30, log=log) as loop:
         while loop.running():
             step = loop.done
-            batch = pad_batch([data[i] for i in schedule[step]], cfg.batch_size)
             t = time.perf_counter()
-            lora, opt_state, loss = train_step(lora, opt_state, frozen, batch)
+            lora, opt_state, loss = train_step(lora, opt_state, frozen, pad_batch([run.data[i] for i in schedule[step]], cfg.batch_size))
             loss = float(loss)
             if not math.isfinite(loss):
                 raise TrainingDiverged(f"{TAG} loss {loss} at step {step + 1}; the last checkpoint is kept")
@@ -393,10 +289,9 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
             wall = wall0 + loop.elapsed_s
             if loop.log_due():
                 rate = loop.rate
-                lr = float(optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup_steps, 1),
-                                                              max(cfg.steps, cfg.warmup_steps + 1), cfg.lr * 0.1)(loop.done))  # fmt: skip
                 curve.write(dict(step=loop.done, examples=loop.done * cfg.batch_size, wall_s=f"{wall:.1f}",
-                                 examples_per_s=f"{rate:.3f}" if rate else "", loss=f"{np.mean(losses):.5f}", lr=f"{lr:.3g}"))  # fmt: skip
+                                 examples_per_s=f"{rate:.3f}" if rate else "", loss=f"{np.mean(losses):.5f}",
+                                 lr=f"{float(lr_at(loop.done)):.3g}"))  # fmt: skip
                 log(f"{TAG} step {loop.done}/{total} (epoch {(loop.done - 1) // per_epoch + 1}) loss {np.mean(losses):.4f} "
                     f"{f'{rate:.2f} examples/s' if rate else 'compiling'} {loop.eta(cfg.batch_size)}")  # fmt: skip
                 losses = []
@@ -409,8 +304,7 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
                 run_eval(loop.done, wall0 + loop.elapsed_s)
             if loop.final_save_due(done):  # not when a periodic checkpoint just saved this step
                 save(loop.done, wall0 + loop.elapsed_s)
-        exit_code = loop.exit_code
-        finished = loop.done
+        exit_code, finished = loop.exit_code, loop.done
     folder.close()
     _plot(Path(out))
     log(f"{TAG} {'done' if finished >= total else f'stopped at step {finished}/{total} (--resume continues)'}; "

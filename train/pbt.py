@@ -43,11 +43,11 @@ from train import checkpoint as ckpt
 from train import cli, curves, distributed
 from train.cli import config_field
 from train.pbt_search import (  # noqa: F401  (re-exported: the search's names are part of this module's API)
-    CONTINUOUS, SEARCH_SPACE, Choice, Range, _dtype, _exploit_explore, _from_unit, _unit, copy_agents,
+    CONTINUOUS, SEARCH_SPACE, Choice, Range, _dtype, _exploit_explore, _from_unit, _unit, copy_agents, gated_scores,
     initial_hparams, pb2_propose, perturb, sample_hparams, select_donors,
 )  # fmt: skip
 from train.ppo_config import HYPER_FIELDS, Hyperparams, PPOConfig
-from train.ppo_update import RECENT, Runner, make_mesh, make_update, runner_state, with_runner_state
+from train.ppo_update import Runner, make_mesh, make_update, runner_state, with_runner_state
 from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
 
 
@@ -139,21 +139,6 @@ class Population:
 
 def _hp_rows(hps: dict, i: int) -> dict:
     return {name: (bool(hps[name][i]) if name == "normalize_advantage" else float(hps[name][i])) for name in HYPER_FIELDS}
-
-
-def _scores(runners_recent) -> np.ndarray:
-    ret, count = runners_recent
-    n = np.maximum(count, 1)
-    filled = np.arange(ret.shape[1])[None] >= ret.shape[1] - count[:, None]
-    return (ret * filled).sum(1) / n
-
-
-def gated_scores(recent_return: np.ndarray, recent_count: np.ndarray, start_scores: np.ndarray) -> np.ndarray:
-    """Each agent's score (P,): the mean of its last RECENT episodes (recent_return (P, RECENT),
-    recent_count (P,)) once it has finished RECENT since its last copy; until then the score it
-    started the interval with (a copied agent: its donor's), because the first episodes to end
-    after a copy are the short, successful ones."""
-    return np.where(recent_count >= RECENT, _scores((recent_return, recent_count)), start_scores)
 
 
 POP_FIELDS = ("interval", "update", "agent_env_steps", "agent", "score", "start_score", "donor") + HYPER_FIELDS

@@ -1,0 +1,149 @@
+"""The planner fine-tune's data: generated complex scenes labelled by the symbolic planner, as token ids.
+
+Scenes come from jaxgrid's generator (1-4 rooms, locked doors, keys in boxes, decoy doors; "go to
+goal" worlds and worlds of every subtask kind), labelled by `planner.symbolic.shortest_plan`, with
+one-step scenes kept at a chosen share (the generator makes ~80% of them). Texts equal to a paper
+scene or to benchmarks/planner.py's generated set (seed 0) are never drawn. Examples are the
+backend's compact prompt (llama.cpp's tokenizer) and the plan's tokens, padded into few shapes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+SEQ_MULTIPLE, ANSWER_MULTIPLE = 32, 16
+BENCHMARK_SEED, BENCHMARK_SCENES = 0, 1000  # benchmarks/planner.py's generated set (seed 0): never trained on
+GENERATOR_BATCH = 2000  # scenes drawn per generator call while filling the shares
+
+
+def world_params():
+    """The two worlds scenes come from: go-to-goal complex missions, and every subtask kind behind locked doors."""
+    import jaxgrid
+
+    goal = jaxgrid.params_for_task("complex", room_counts=(1, 2, 3, 4), decoy_doors=True)
+    kinds = jaxgrid.EnvParams(room_counts=(1, 2, 3, 4), all_doors_open=False, decoy_doors=True)
+    return goal, kinds
+
+
+def generated_scenes(params, seed: int, n: int) -> list:
+    """The first `n` scenes (`jaxgrid.scene.Scene`) the generator makes from `PRNGKey(seed)` split n ways."""
+    import jaxgrid
+    from jaxgrid.scene import scene_from_state
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), n)
+    states = jax.tree.map(np.asarray, jax.jit(jax.vmap(lambda k: jaxgrid.generate(k, params)))(keys))
+    return [scene_from_state(jax.tree.map(lambda x: x[i], states)) for i in range(n)]
+
+
+def excluded_texts() -> set[str]:
+    """Canonical texts never trained on: the paper's scenes and benchmarks/planner.py's generated set."""
+    import jaxgrid
+    from jaxgrid.scene import scene_text
+    from planner.paper import paper_scenes
+    from planner.scene_io import canonical_text
+
+    out = {canonical_text(p.text) for p in paper_scenes()}
+    bench = generated_scenes(jaxgrid.params_for_task("complex"), BENCHMARK_SEED, BENCHMARK_SCENES)
+    return out | {canonical_text(scene_text(s)) for s in bench}
+
+
+def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: float, exclude: set[str]) -> list[tuple[str, tuple]]:
+    """`n` distinct (scene text, shortest plan) pairs, with the asked shares of one-step plans and of
+    any-subtask worlds; texts in `exclude` are skipped (and every chosen text is added to it)."""
+    from jaxgrid.scene import scene_text
+    from planner.scene_io import canonical_text
+    from planner.symbolic import shortest_plan
+
+    goal, kinds = world_params()
+    want = {}
+    n_kinds = round(n * all_kinds_share)
+    for world, count in (("kinds", n_kinds), ("goal", n - n_kinds)):
+        one = round(count * one_step_share)
+        want[world, True], want[world, False] = one, count - one
+    got = {k: [] for k in want}
+    rounds = 0
+    while any(len(got[k]) < want[k] for k in want):
+        for world, params in (("goal", goal), ("kinds", kinds)):
+            if all(len(got[world, one]) >= want[world, one] for one in (True, False)):
+                continue
+            for scene in generated_scenes(params, seed * 1_000_003 + rounds * 2 + (world == "kinds"), GENERATOR_BATCH):
+                plan = shortest_plan(scene)
+                text = scene_text(scene)
+                key = canonical_text(text)
+                bucket = (world, plan is not None and len(plan) == 1)
+                if plan is None or key in exclude or len(got[bucket]) >= want[bucket]:
+                    continue
+                exclude.add(key)
+                got[bucket].append((text, plan))
+        rounds += 1
+        if rounds > 200:
+            raise RuntimeError(f"could not draw {n} distinct scenes with these shares")
+    out = [pair for k in want for pair in got[k]]
+    order = np.random.default_rng(seed).permutation(len(out))
+    return [out[i] for i in order]
+
+
+@dataclasses.dataclass(frozen=True)
+class Encoded:
+    """One example as token ids: the prompt (compact chat) and the answer (plan lines + end of turn)."""
+
+    prompt: tuple[int, ...]
+    answer: tuple[int, ...]
+    steps: int
+
+
+def encode(tok, text: str, plan: tuple) -> Encoded:
+    from planner.base import format_plan
+    from planner.llama import chat_tokens
+    from planner.prompt import compact_messages
+
+    prompt = chat_tokens(tok, compact_messages(text))
+    answer = tok.tokenize(format_plan(plan).encode("utf-8"), add_bos=False, special=False) + [tok.token_eos()]
+    return Encoded(tuple(prompt), tuple(answer), len(plan))
+
+
+def _round_up(n: int, multiple: int) -> int:
+    return -(-n // multiple) * multiple
+
+
+def pad_batch(examples: list[Encoded], batch_size: int) -> dict:
+    """Arrays of one batch, right-padded: tokens (B, T) (prompt + answer), `where` (B, A) the positions whose
+    next-token logits are scored, `target` (B, A), `mask` (B, A); T and A rounded up to fixed multiples.
+    A short last batch is filled with masked copies of its first example (the shape stays a bucket's)."""
+    lengths = [len(e.prompt) + len(e.answer) for e in examples]
+    t = _round_up(max(lengths), SEQ_MULTIPLE)
+    a = _round_up(max(len(e.answer) for e in examples), ANSWER_MULTIPLE)
+    tokens = np.zeros((batch_size, t), np.int32)
+    where = np.zeros((batch_size, a), np.int32)
+    target = np.zeros((batch_size, a), np.int32)
+    mask = np.zeros((batch_size, a), np.float32)
+    for row in range(batch_size):
+        e = examples[row] if row < len(examples) else examples[0]
+        seq = e.prompt + e.answer
+        tokens[row, : len(seq)] = seq
+        n = len(e.answer)
+        where[row, :n] = np.arange(len(e.prompt) - 1, len(e.prompt) - 1 + n)
+        target[row, :n] = e.answer
+        mask[row, :n] = 1.0 if row < len(examples) else 0.0
+    return dict(tokens=tokens, where=where, target=target, mask=mask)
+
+
+def epoch_batches(n: int, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
+    """Example indices of one epoch's batches: a fresh shuffle, each chunk of 16 batches sorted by index
+    length order later (`length_sorted`), so a batch holds examples of similar length."""
+    order = np.random.default_rng([seed, epoch]).permutation(n)
+    return [order[i : i + batch_size] for i in range(0, n, batch_size)]
+
+
+def length_sorted(batches: list[np.ndarray], lengths: np.ndarray, batch_size: int, chunk: int = 16) -> list[np.ndarray]:
+    """Within every run of `chunk` batches, regroup the examples by length (less padding, same examples
+    per step), keeping the chunks' order so the schedule stays a function of the seed."""
+    out = []
+    for i in range(0, len(batches), chunk):
+        ids = np.concatenate(batches[i : i + chunk])
+        ids = ids[np.argsort(lengths[ids], kind="stable")]
+        out += [ids[j : j + batch_size] for j in range(0, len(ids), batch_size)]
+    return out
