@@ -1,4 +1,4 @@
-"""The Gymnasium adapter (jaxgrid/gymnasium_env.py): every id registered and passing gymnasium's check_env, the
+"""The Gymnasium adapter (jaxgrid/gymnasium_env.py): every id registered, every task and room count passing gymnasium's check_env, the
 single and vector envs stepping as jaxgrid.step does, and stable-baselines3's PPO training on it."""
 
 import warnings
@@ -37,14 +37,28 @@ def test_every_id_is_registered_with_both_entry_points():
         jaxgrid.gymnasium_env.GymnasiumEnv(FAST_ID, render_mode="human")
 
 
-# check_env compiles each id's reset and step (seconds each): two ids in the fast subset, the rest slow
+# check_env compiles each id's reset and step (seconds each). It runs on every task's default id and on each room
+# count once, on four tasks; the test below it proves that the other R<n> ids differ from a checked one only in
+# their room count (their programs are the same code on other static room counts).
 CHECKED_FAST = (FAST_ID, "JaxGrid-Complex-v0")
+CHECKED = tuple(jaxgrid.registry.id_for(t) for t in jaxgrid.TASKS) + tuple(
+    jaxgrid.registry.id_for(t, n) for t, n in zip(("goto_goal", "pickup", "toggle", "complex"), jaxgrid.registry.ROOM_COUNTS)
+)
 
 
-@pytest.mark.parametrize("env_id", [
-    pytest.param(i, marks=() if i in CHECKED_FAST else pytest.mark.slow) for i in jaxgrid.registered_environments()
-])
-@pytest.mark.slow
+def test_the_unchecked_room_ids_are_their_tasks_world_with_that_room_count():
+    assert {jaxgrid.registry.spec(i)[1] for i in CHECKED} == {None, *jaxgrid.registry.ROOM_COUNTS}
+    assert {jaxgrid.registry.spec(i)[0] for i in CHECKED} == set(jaxgrid.TASKS)
+    for env_id in set(jaxgrid.registered_environments()) - set(CHECKED):
+        task, rooms = jaxgrid.registry.spec(env_id)
+        default = jaxgrid.registry.params_for_id(jaxgrid.registry.id_for(task))
+        assert jaxgrid.registry.params_for_id(env_id) == default.replace(room_counts=(rooms,)), env_id
+        gym_env = gym.make(env_id).unwrapped
+        assert gym_env.params == jaxgrid.registry.params_for_id(env_id)
+        assert gym_env.observation_space == gym.make(jaxgrid.registry.id_for(task)).unwrapped.observation_space
+
+
+@pytest.mark.parametrize("env_id", [pytest.param(i, marks=() if i in CHECKED_FAST else pytest.mark.slow) for i in CHECKED])
 def test_check_env(env_id):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # gymnasium's checker warns about what it does not fail on
