@@ -133,3 +133,18 @@ def test_a_tiny_run_writes_its_folder_refuses_a_rerun_and_resumes(tmp_path, monk
 
     names = sorted(t.name for t in gguf.GGUFReader(str(out / "adapter.gguf")).tensors)
     assert names == sorted(f"blk.{i}.{n}.weight.lora_{p}" for i in (2, 3) for n in ("attn_q", "ffn_down") for p in "ab")
+    # --init-adapter starts a run from that file: the checkpoint's LoRA up to f16 rounding; another shape is refused
+    from planner import gguf_model as gm
+    from train import checkpoint as ckpt
+
+    hp, _ = gm.load_gguf(base)
+    spec = ft.FinetuneConfig(lora_layers=2, lora_rank=2, lora_targets="q,down").lora_spec()
+    saved = ckpt.load(out).params
+    started = ft.start_adapter(str(out / "adapter.gguf"), hp, spec)
+    for t in ("q", "down"):
+        for part in "ab":
+            np.testing.assert_allclose(started[t][part], np.asarray(saved[t][part]), rtol=1e-3, atol=1e-4)
+    with pytest.raises(ValueError, match="rank 2"):
+        ft.start_adapter(str(out / "adapter.gguf"), hp, ft.FinetuneConfig(lora_layers=2, lora_rank=4).lora_spec())
+    assert ft.main(flags + ["--out", str(tmp_path / "x"), "--init-adapter", str(tmp_path / "missing.gguf")]) == 2
+    assert "no such file" in capsys.readouterr().err

@@ -69,6 +69,8 @@ class FinetuneConfig:
     lora_layers: int = cli.config_field(10, "LoRA on the upper N blocks (the blocks below run without gradient)")
     lora_targets: str = cli.config_field("q,k,v,o,gate,up,down", "the linears that get adapters, comma-separated")
     eval_every: int = cli.config_field(50, "held-out eval every N steps")
+    init_adapter: str = cli.config_field("", "start the LoRA from this GGUF adapter ('default': the committed one) "
+                                         "instead of B = 0; its rank, alpha, layers and targets must be this run's")
     seed: int = cli.config_field(1, "scene and initialisation seed (the held-out scenes use seed + 1000)")
 
     def __post_init__(self):
@@ -187,6 +189,7 @@ class Prepared:
     params: dict
     data: list[Encoded]
     heldout: list[Encoded]
+    init_lora: dict | None = None  # --init-adapter's params
 
 
 def prepare(cfg: FinetuneConfig, log=print) -> Prepared:
@@ -200,10 +203,12 @@ def prepare(cfg: FinetuneConfig, log=print) -> Prepared:
     tok = gm.tokenizer(base)
     spec = cfg.lora_spec()
     gm.lora_start(hp, spec)  # refuse more LoRA layers than the model has, before any data work
+    init_lora = start_adapter(cfg.init_adapter, hp, spec) if cfg.init_adapter else None
     exclude = excluded_texts()
     heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, cfg.one_step_share, cfg.all_kinds_share, exclude)
     train_pairs = labelled_scenes(cfg.examples, cfg.seed, cfg.one_step_share, cfg.all_kinds_share, exclude)
-    out = Prepared(base, hp, params, [encode(tok, t, p) for t, p in train_pairs], [encode(tok, t, p) for t, p in heldout_pairs])
+    out = Prepared(base, hp, params, [encode(tok, t, p) for t, p in train_pairs], [encode(tok, t, p) for t, p in heldout_pairs],
+                   init_lora)
     lengths = np.array([len(e.prompt) + len(e.answer) for e in out.data])
     plan_lengths = np.bincount([e.steps for e in out.data])
     log(f"{TAG} {base.name}: {hp.n_layer} blocks, LoRA rank {spec.rank} on {','.join(spec.targets)} of the upper "
@@ -218,6 +223,22 @@ def step_schedule(cfg: FinetuneConfig, data: list[Encoded]) -> list[np.ndarray]:
     lengths = np.array([len(e.prompt) + len(e.answer) for e in data])
     return [b for epoch in range(cfg.epochs)
             for b in length_sorted(epoch_batches(len(data), cfg.batch_size, cfg.seed, epoch), lengths, cfg.batch_size)]  # fmt: skip
+
+
+def start_adapter(path: str, hp, spec) -> dict:
+    """The LoRA params of an adapter file ("default": the committed one) to continue training from."""
+    from planner import gguf_model as gm
+    from planner.models import PACKAGED_ADAPTER
+
+    path = PACKAGED_ADAPTER if path == "default" else Path(path)
+    if not Path(path).is_file():
+        raise ValueError(f"--init-adapter: no such file {path}")
+    saved, params = gm.read_lora_adapter(path, hp)
+    if saved != spec:
+        raise ValueError(f"--init-adapter: {path} is rank {saved.rank}, alpha {saved.alpha}, {saved.n_layers} layers, "
+                         f"targets {','.join(saved.targets)}; this run asks for {spec.rank}, {spec.alpha}, {spec.n_layers}, "
+                         f"{','.join(spec.targets)}")  # fmt: skip
+    return jax.tree.map(jnp.asarray, params)
 
 
 def _fresh_or_resumed(folder: RunFolder, resume: bool, lora, opt_state, config: dict, log):
@@ -251,6 +272,8 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
     run.params = {}
     optimizer, train_step, eval_batch = make_functions(hp, spec, cfg)
     lora = gm.init_lora(jax.random.key(cfg.seed), hp, {"layers": {t: frozen["upper"][t] for t in spec.targets}}, spec)
+    if run.init_lora is not None:
+        lora = run.init_lora
     opt_state = optimizer.init(lora)
     config = dict(network=dict(kind="gguf-lora", base=run.base.name, **dataclasses.asdict(spec)), finetune=dataclasses.asdict(cfg))
     lora, opt_state, done, wall0 = _fresh_or_resumed(folder, resume, lora, opt_state, dict(config, command=command), log)
