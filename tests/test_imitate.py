@@ -16,8 +16,8 @@ from train import imitate
 from train.executors import load_model
 from train.oracle import optimal_actions, oracle_action
 
-TINY = imitate.ImitateConfig(task="goto_goal", room_counts=(1,), total_steps=24 * 128 * 8, num_envs=128, num_steps=8,
-                             num_epochs=16, num_minibatches=2, pool_size=128, pool_refresh=64, oracle_prob=0.5,
+TINY = imitate.ImitateConfig(task="goto_goal", room_counts=(1,), total_steps=24 * 64 * 8, num_envs=64, num_steps=8,
+                             num_epochs=16, num_minibatches=2, pool_size=64, pool_refresh=32, oracle_prob=0.5,
                              oracle_decay=0.5, lr_init=3e-3, lr_final=1e-3)  # fmt: skip
 
 
