@@ -105,6 +105,7 @@ def run_row(planner, cases: list[Case], label: dict, cold_cases: int = 0) -> dic
     n_decided, decisions_known = 0, False
     n_valid = n_shortest = n_exact = n_exact14 = n_first_valid = n_first_shortest = 0
     multi = multi_shortest = 0
+    by_length = collections.defaultdict(collections.Counter)  # reference plan length -> counts
     for case in cases:
         result = planner.plan(case.text)
         paths[result.path] += 1
@@ -134,6 +135,7 @@ def run_row(planner, cases: list[Case], label: dict, cold_cases: int = 0) -> dic
         if len(case.reference) > 1:
             multi += 1
             multi_shortest += shortest
+        by_length[len(case.reference)].update(scenes=1, valid_and_shortest=shortest, first_try_valid_and_shortest=shortest and first_try)
     cold = []
     if cold_cases and hasattr(planner, "forget_warm_state"):
         for case in cases[:cold_cases]:
@@ -158,6 +160,9 @@ def run_row(planner, cases: list[Case], label: dict, cold_cases: int = 0) -> dic
         paths=dict(sorted(paths.items())),
         first_try_valid=n_first_valid,
         first_try_valid_and_shortest=n_first_shortest,
+        first_try_valid_and_shortest_rate=n_first_shortest / n if n else None,
+        by_plan_length={str(k): {f: int(c[f]) for f in ("scenes", "valid_and_shortest", "first_try_valid_and_shortest")}
+                        for k, c in sorted(by_length.items())},  # fmt: skip
         fallback_rate=paths.get("fallback", 0) / n if n else None,
         latency_median_warm_s=statistics.median(latencies) if latencies else None,
         latency_p90_warm_s=percentile(latencies, 0.9),
@@ -259,6 +264,10 @@ def print_row(row: dict) -> None:
         f"{row['tokens_generated_mean']:6.1f} {decided:>7}  {paths}  invalid: {reasons}",
         flush=True,
     )
+    if row["scene_set"] != "paper":
+        print(f"#   {row['scene_set']}: first try shortest {row['first_try_valid_and_shortest']}/{n}; by plan length (first try / all "
+              "shortest / scenes): " + ", ".join(f"{k}: {c['first_try_valid_and_shortest']}/{c['valid_and_shortest']}/{c['scenes']}"
+                                                for k, c in row["by_plan_length"].items()), flush=True)  # fmt: skip
 
 
 HEADER = (

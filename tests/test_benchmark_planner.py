@@ -10,6 +10,7 @@ the real backend with the embedded model.
 
 from __future__ import annotations
 
+import collections
 import json
 import re
 from pathlib import Path
@@ -234,6 +235,10 @@ def test_generated_scenes_rows(capsys, scripted_llama, monkeypatch):
     header, lines = table_lines(out)
     for line in lines:
         assert_aligned(header, line)
+    # under each generated row, its first-try share and the counts by reference plan length
+    lengths = collections.Counter(len(c.reference) for c in cases)
+    by_length = ", ".join(f"{k}: {v}/{v}/{v}" for k, v in sorted(lengths.items()))
+    assert out.count(f"#   generated: first try shortest 3/3; by plan length (first try / all shortest / scenes): {by_length}") == 2
     got = [(c[1], c[4], c[5], c[6]) for c in map(str.split, lines)]
     assert got == [
         ("symbolic", "paper", "15/15", "15/15"),
