@@ -60,6 +60,8 @@ class FinetuneConfig:
     heldout: int = cli.config_field(160, "held-out scenes for the periodic eval (other seeds)")
     one_step_share: float = cli.config_field(0.3, "share of one-step plans among the training and held-out scenes")
     all_kinds_share: float = cli.config_field(0.35, "share of scenes whose mission is any subtask (the rest: go to goal)")
+    main_share: float = cli.config_field(0.0, "share of the go-to-goal scenes drawn from the main job's world (2-4 rooms, "
+                                         "no decoy doors; the rest: 1-4 rooms with decoys)")
     batch_size: int = cli.config_field(8, "examples per step")
     lr: float = cli.config_field(1e-3, "AdamW peak learning rate (linear warm-up, cosine decay to 10%)")
     warmup_steps: int = cli.config_field(20, "linear warm-up steps")
@@ -77,7 +79,7 @@ class FinetuneConfig:
         for name in ("examples", "epochs", "heldout", "batch_size", "lora_rank", "lora_layers", "eval_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("one_step_share", "all_kinds_share"):
+        for name in ("one_step_share", "all_kinds_share", "main_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if not self.lr > 0 or self.warmup_steps < 0 or self.weight_decay < 0:
@@ -192,8 +194,9 @@ class Prepared:
     init_lora: dict | None = None  # --init-adapter's params
 
 
-def prepare(cfg: FinetuneConfig, log=print) -> Prepared:
-    """Load the base model and draw, label and encode the held-out and training scenes (disjoint texts)."""
+def prepare(cfg: FinetuneConfig, log=print, resume: bool = False) -> Prepared:
+    """Load the base model (and `init_adapter`, unless resuming) and draw, label and encode the held-out and
+    training scenes (disjoint texts)."""
     from planner import gguf_model as gm
     from planner.models import resolve_model
 
@@ -203,10 +206,11 @@ def prepare(cfg: FinetuneConfig, log=print) -> Prepared:
     tok = gm.tokenizer(base)
     spec = cfg.lora_spec()
     gm.lora_start(hp, spec)  # refuse more LoRA layers than the model has, before any data work
-    init_lora = start_adapter(cfg.init_adapter, hp, spec) if cfg.init_adapter else None
+    init_lora = start_adapter(cfg.init_adapter, hp, spec) if cfg.init_adapter and not resume else None
     exclude = excluded_texts()
-    heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, cfg.one_step_share, cfg.all_kinds_share, exclude)
-    train_pairs = labelled_scenes(cfg.examples, cfg.seed, cfg.one_step_share, cfg.all_kinds_share, exclude)
+    shares = dict(one_step_share=cfg.one_step_share, all_kinds_share=cfg.all_kinds_share, main_share=cfg.main_share)
+    heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, exclude=exclude, **shares)
+    train_pairs = labelled_scenes(cfg.examples, cfg.seed, exclude=exclude, **shares)
     out = Prepared(base, hp, params, [encode(tok, t, p) for t, p in train_pairs], [encode(tok, t, p) for t, p in heldout_pairs],
                    init_lora)
     lengths = np.array([len(e.prompt) + len(e.answer) for e in out.data])
@@ -266,7 +270,7 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
     folder.check_writable()
     spec = cfg.lora_spec()
     total = cfg.steps if steps is None else min(steps, cfg.steps)
-    run = prepare(cfg, log)
+    run = prepare(cfg, log, resume)
     hp = run.hp
     frozen = frozen_weights(hp, run.params, spec)
     run.params = {}

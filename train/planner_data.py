@@ -19,13 +19,18 @@ BENCHMARK_SEED, BENCHMARK_SCENES = 0, 1000  # benchmarks/planner.py's generated 
 GENERATOR_BATCH = 2000  # scenes drawn per generator call while filling the shares
 
 
-def world_params():
-    """The two worlds scenes come from: go-to-goal complex missions, and every subtask kind behind locked doors."""
+def world_params() -> dict:
+    """The worlds scenes come from: go-to-goal complex missions with decoy doors ("goal"), every subtask kind
+    behind locked doors ("kinds"), and the main job's own world ("main": complex missions, 2-4 rooms, no decoys)."""
     import jaxgrid
 
-    goal = jaxgrid.params_for_task("complex", room_counts=(1, 2, 3, 4), decoy_doors=True)
-    kinds = jaxgrid.EnvParams(room_counts=(1, 2, 3, 4), all_doors_open=False, decoy_doors=True)
-    return goal, kinds
+    return dict(goal=jaxgrid.params_for_task("complex", room_counts=(1, 2, 3, 4), decoy_doors=True),
+                kinds=jaxgrid.EnvParams(room_counts=(1, 2, 3, 4), all_doors_open=False, decoy_doors=True),
+                main=jaxgrid.params_for_task("complex"))  # fmt: skip
+
+
+# each world's generator seeds: the first two as before "main" existed, so older runs draw the same scenes
+WORLD_SEED_OFFSET = dict(goal=0, kinds=1, main=500_000)
 
 
 def generated_scenes(params, seed: int, n: int) -> list:
@@ -50,26 +55,30 @@ def excluded_texts() -> set[str]:
     return out | {canonical_text(scene_text(s)) for s in bench}
 
 
-def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: float, exclude: set[str]) -> list[tuple[str, tuple]]:
-    """`n` distinct (scene text, shortest plan) pairs, with the asked shares of one-step plans and of
-    any-subtask worlds; texts in `exclude` are skipped (and every chosen text is added to it)."""
+def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: float, exclude: set[str],
+                    main_share: float = 0.0) -> list[tuple[str, tuple]]:  # fmt: skip
+    """`n` distinct (scene text, shortest plan) pairs, with the asked shares of one-step plans, of any-subtask
+    worlds, and of the go-to-goal scenes that come from the main job's world; texts in `exclude` are skipped
+    (and every chosen text is added to it)."""
     from jaxgrid.scene import scene_text
     from planner.scene_io import canonical_text
     from planner.symbolic import shortest_plan
 
-    goal, kinds = world_params()
-    want = {}
+    worlds = world_params()
     n_kinds = round(n * all_kinds_share)
-    for world, count in (("kinds", n_kinds), ("goal", n - n_kinds)):
+    n_main = round((n - n_kinds) * main_share)
+    want = {}
+    for world, count in (("kinds", n_kinds), ("goal", n - n_kinds - n_main), ("main", n_main)):
         one = round(count * one_step_share)
         want[world, True], want[world, False] = one, count - one
     got = {k: [] for k in want}
     rounds = 0
     while any(len(got[k]) < want[k] for k in want):
-        for world, params in (("goal", goal), ("kinds", kinds)):
+        for world in ("goal", "kinds", "main"):
             if all(len(got[world, one]) >= want[world, one] for one in (True, False)):
                 continue
-            for scene in generated_scenes(params, seed * 1_000_003 + rounds * 2 + (world == "kinds"), GENERATOR_BATCH):
+            offset = WORLD_SEED_OFFSET[world] + rounds * (1 if world == "main" else 2)
+            for scene in generated_scenes(worlds[world], seed * 1_000_003 + offset, GENERATOR_BATCH):
                 plan = shortest_plan(scene)
                 text = scene_text(scene)
                 key = canonical_text(text)
