@@ -180,10 +180,7 @@ def resolve(path: str | os.PathLike) -> Path:
 
 def latest_step_dir(run_dir: str | os.PathLike) -> Path | None:
     """The newest step directory of a run, or None if it has none (for `--resume`)."""
-    directory = Path(run_dir) / CKPT_DIR
-    if not directory.is_dir():
-        return None
-    steps = step_dirs(directory)
+    steps = step_dirs(Path(run_dir) / CKPT_DIR)
     return steps[-1] if steps else None
 
 

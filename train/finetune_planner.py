@@ -235,7 +235,7 @@ def start_adapter(path: str, hp, spec) -> dict:
     from planner.models import PACKAGED_ADAPTER
 
     path = PACKAGED_ADAPTER if path == "default" else Path(path)
-    if not Path(path).is_file():
+    if not path.is_file():
         raise ValueError(f"--init-adapter: no such file {path}")
     saved, params = gm.read_lora_adapter(path, hp)
     if saved != spec:
@@ -275,9 +275,9 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
     frozen = frozen_weights(hp, run.params, spec)
     run.params = {}
     optimizer, train_step, eval_batch = make_functions(hp, spec, cfg)
-    lora = gm.init_lora(jax.random.key(cfg.seed), hp, {"layers": {t: frozen["upper"][t] for t in spec.targets}}, spec)
-    if run.init_lora is not None:
-        lora = run.init_lora
+    lora = run.init_lora
+    if lora is None:
+        lora = gm.init_lora(jax.random.key(cfg.seed), hp, {"layers": {t: frozen["upper"][t] for t in spec.targets}}, spec)
     opt_state = optimizer.init(lora)
     config = dict(network=dict(kind="gguf-lora", base=run.base.name, **dataclasses.asdict(spec)), finetune=dataclasses.asdict(cfg))
     lora, opt_state, done, wall0 = _fresh_or_resumed(folder, resume, lora, opt_state, dict(config, command=command), log)
@@ -306,8 +306,9 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
     with HostLoop(TAG, total, done=done, time_limit_s=time_limit_s, ckpt_minutes=ckpt_minutes, log_seconds=30, log=log) as loop:
         while loop.running():
             step = loop.done
+            batch = pad_batch([run.data[i] for i in schedule[step]], cfg.batch_size)
             t = time.perf_counter()
-            lora, opt_state, loss = train_step(lora, opt_state, frozen, pad_batch([run.data[i] for i in schedule[step]], cfg.batch_size))
+            lora, opt_state, loss = train_step(lora, opt_state, frozen, batch)
             loss = float(loss)
             if not math.isfinite(loss):
                 raise TrainingDiverged(f"{TAG} loss {loss} at step {step + 1}; the last checkpoint is kept")

@@ -130,19 +130,14 @@ def _exploit_explore(key, runners, hps, scores, num_replaced: int, resample_p: f
     return runners, perturb(k_exp, hps, replaced, resample_p), source, replaced
 
 
-def _scores(runners_recent) -> np.ndarray:
-    ret, count = runners_recent
-    n = np.maximum(count, 1)
-    filled = np.arange(ret.shape[1])[None] >= ret.shape[1] - count[:, None]
-    return (ret * filled).sum(1) / n
-
-
 def gated_scores(recent_return: np.ndarray, recent_count: np.ndarray, start_scores: np.ndarray) -> np.ndarray:
     """Each agent's score (P,): the mean of its last RECENT episodes (recent_return (P, RECENT),
     recent_count (P,)) once it has finished RECENT since its last copy; until then the score it
     started the interval with (a copied agent: its donor's), because the first episodes to end
     after a copy are the short, successful ones."""
-    return np.where(recent_count >= RECENT, _scores((recent_return, recent_count)), start_scores)
+    filled = np.arange(recent_return.shape[1])[None] >= recent_return.shape[1] - recent_count[:, None]
+    mean = (recent_return * filled).sum(1) / np.maximum(recent_count, 1)
+    return np.where(recent_count >= RECENT, mean, start_scores)
 
 
 # --- PB2's proposal (host side) -----------------------------------------------------------
