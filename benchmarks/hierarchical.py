@@ -12,8 +12,11 @@ hierarchical loop of `train/hierarchy.py` (plan once per episode, `done` switche
 replan on the current scene when the plan runs out, 121 steps for everything), or the
 end-to-end `complex` executor alone on the mission (the paper's "No Language Model").
 
-Planners: `free`, `grammar`, `verified` (the embedded SmolLM2 GGUF through planner/llama.py;
-`--model PATH` adds the same modes for a user GGUF), `symbolic` (the exact shortest plan).
+Planners: `free`, `grammar`, `verified` (the embedded SmolLM2 GGUF with its committed LoRA adapter
+through planner/llama.py, under a grammar that only spells, `--grammar-steps present`; `--adapter none`
+for the base model, `--model PATH` adds the same modes for a user GGUF), `symbolic` (the exact
+shortest plan). The attribution table counts each LLM row's first plans that were valid with no
+repair or fallback, and of those the ones as short as the symbolic plan (`first_try_*` in --json).
 Executors: `all`, `distilled`, `moe`, `plan_tuned`, `complex` (checkpoints; `NAME=PATH` overrides
 the default checkpoints/NAME; a missing checkpoint skips its rows with a note), `oracle` (the BFS
 expert of train/oracle.py on the true state: a perfect executor). `moe` is the original's
@@ -108,13 +111,13 @@ class BenchConfig:
     max_replans: int = 2
     reset_stack: bool = False
     decoder: str = "choices"
-    grammar_steps: str = "valid"
+    grammar_steps: str = "present"
     repairs: int = 2
     threads: int = 1
     cache_dir: str | None = None
     no_cache: bool = False
     no_gif: bool = False
-    adapter: str = "none"  # the published rows are the base model's (see --adapter)
+    adapter: str = "default"  # the committed LoRA adapter with the embedded model; "none" for the base model
 
     def __post_init__(self):
         if self.episodes <= 0:
@@ -219,6 +222,23 @@ def paper_comparable(row: Row) -> bool:
     return row.planner.mode in LLM_MODES and row.executor in ("all", "distilled", "moe")
 
 
+def first_try_counts(first_plans: list, planner: PlannerSpec | None) -> dict:
+    """How many of the episodes' first plans the LLM got right by itself: valid on the true scene with no repair and
+    no fallback, and of those, as short as the symbolic planner's plan for the same scene text. None for the symbolic
+    planner and end-to-end rows."""
+    if planner is None or planner.mode == "symbolic":
+        return dict(first_try_valid=None, first_try_shortest=None, first_try_shortest_rate=None)
+    symbolic, shortest = SymbolicPlanner(), {}
+    first = [p for p in first_plans if p.path == "llm_first_try" and p.valid_true]
+    for plan in first:
+        if plan.scene_text not in shortest:
+            steps = symbolic.plan(plan.scene_text).steps
+            shortest[plan.scene_text] = len(steps) if steps is not None else None
+    n_shortest = sum(len(p.steps) == shortest[p.scene_text] for p in first)
+    return dict(first_try_valid=len(first), first_try_shortest=n_shortest,
+                first_try_shortest_rate=n_shortest / len(first_plans) if first_plans else None)
+
+
 def row_record(row: Row, logs, timing, meta: dict, cfg: BenchConfig) -> dict:
     rewards = np.array([log.reward for log in logs], np.float64)
     lengths = np.array([log.steps for log in logs])
@@ -260,6 +280,7 @@ def row_record(row: Row, logs, timing, meta: dict, cfg: BenchConfig) -> dict:
         first_plan_paths=dict(sorted(collections.Counter(p.path for p in first_plans).items())),
         first_plans_valid=sum(p.valid for p in first_plans),
         first_plans_valid_true=sum(p.valid_true for p in first_plans),
+        **first_try_counts(first_plans, row.planner),
         planner_calls=len(all_plans),
         replans=len(all_plans) - len(first_plans),
         plan_s=float(sum(distinct.values())),
@@ -282,6 +303,8 @@ def run_row(row: Row, executor: Executor, meta: dict, planner, layouts, memo: di
     logs, timing = run_hierarchical(executor, planner, verify, env_params, layouts, key, config, memo=memo)
     row.logs = logs
     row.record = row_record(row, logs, timing, meta, cfg)
+    adapter = getattr(planner, "adapter_path", None)  # the LoRA adapter the LLM planner loaded (None: the base model)
+    row.record["planner_adapter"] = adapter.name if adapter is not None else None
     return row.record
 
 
@@ -304,16 +327,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reset-stack", action="store_true", help="zero the executor's frame stack at every new subtask")
     p.add_argument("--decoder", default="choices", choices=("choices", "gbnf"),
                    help="constrained decoder: token-trie choices (default, fast) or llama.cpp's GBNF sampler")
-    p.add_argument("--grammar-steps", default="valid", choices=("present", "useful", "valid"),
-                   help="what the grammar allows before the mission (grammar and verified modes; default valid)")
+    p.add_argument("--grammar-steps", default="present", choices=("present", "useful", "valid"),
+                   help="what the grammar allows before the mission (grammar and verified modes): present (default: "
+                        "it only spells, any step naming an object in the scene), useful, or valid (the world's rules)")
     p.add_argument("--repairs", type=int, default=2, help="back-prompts after an invalid plan (verified mode)")
     p.add_argument("--threads", type=int, default=1, help="llama.cpp threads")
     p.add_argument("--cache-dir", default=None, help="plan cache directory (default ~/.cache/jaxgrid-planner/plans)")
     p.add_argument("--no-cache", action="store_true", help="decode every LLM plan (no disk cache)")
     p.add_argument("--no-gif", action="store_true", help="skip the GIFs")
-    p.add_argument("--adapter", default="none", metavar="PATH|default|none",
-                   help="LoRA adapter for the embedded model: none (default: the base model, as the published "
-                        "Table 10 rows), default (the committed planner/data/adapters one) or a GGUF path")
+    p.add_argument("--adapter", default="default", metavar="PATH|default|none",
+                   help="LoRA adapter for the embedded model: default (the committed planner/data/adapters one), "
+                        "none (the base model) or a GGUF path")
     return p
 
 

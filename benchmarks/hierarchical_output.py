@@ -87,11 +87,14 @@ def format_attribution(records: list[dict]) -> str:
         timeouts = ", ".join(f"{k} {v}" for k, v in r["timeouts_by_kind"].items()) or "-"
         paths = ", ".join(f"{k} {v}" for k, v in r["first_plan_paths"].items()) or "-"
         extra = f"; unattributed {f['unattributed']}" if f["unattributed"] else ""
+        if r.get("first_try_shortest") is not None:
+            extra += f"; LLM first try: {r['first_try_valid']} valid, {r['first_try_shortest']} shortest of {r['episodes']}"
         lines.append(f"{r['row']:34} {r['failed']:6d} {f['invalid_plan']:7d} {f['valid_but_wrong_plan']:6d} "
                      f"{f['executor_failure']:8d} {f['timeout']:7d}  exec: {detail}; timeout: {timeouts}; plans: {paths}{extra}")  # fmt: skip
     lines.append("invalid: the plan fails on the true scene and on the text the planner read (or there is no plan); wrong: it "
                  "passes on the text but not on the true scene; executor: a `done` that did not complete subtask #k of a "
-                 "plan valid on the true scene; timeout: the 121 steps ran out on that subtask.")  # fmt: skip
+                 "plan valid on the true scene; timeout: the 121 steps ran out on that subtask. LLM first try: first plans "
+                 "valid with no repair and no fallback, and of those as short as the symbolic planner's.")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -36,7 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="GGUF LoRA adapter for the llama.cpp model; default: the committed planner adapter with the embedded model, "
                              "none with any other; 'none' runs the base model (with the few-shot prompt)")
     parser.add_argument("--mode", default="verified", choices=MODES + ("symbolic",))
-    parser.add_argument("--grammar-steps", default="valid", choices=GRAMMAR_STEPS, help="what a grammar allows before the mission")
+    parser.add_argument("--grammar-steps", default="present", choices=GRAMMAR_STEPS,
+                        help="what a grammar allows before the mission: present (default: it only spells, any step naming "
+                             "an object in the scene), useful, valid (the world's rules), none")
     parser.add_argument("--repairs", type=int, default=2, help="back-prompts after an invalid plan (verified mode)")
     parser.add_argument("--no-fallback", action="store_true", help="fail instead of using the symbolic plan (verified mode)")
     parser.add_argument("--decoder", default="gbnf", choices=("gbnf", "choices"),

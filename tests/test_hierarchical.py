@@ -23,7 +23,7 @@ from planner.scene_io import canonical_text
 from planner.symbolic import SymbolicPlanner
 from planner.verify import verify
 from train import evaluate as ev
-from train.episode_log import EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, WRONG_PLAN, replay
+from train.episode_log import EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, WRONG_PLAN, PlanRecord, replay
 from train.executors import oracle_policy
 from train.executors import Executor
 from train.hierarchy import LoopConfig, run_hierarchical
@@ -301,6 +301,11 @@ def test_benchmark_end_to_end(tmp_path, capsys):
         assert r["episodes"] == E and r["success_rate"] == 1.0 and 60 < r["mean_reward_x100"] <= 100
         assert r["mean_reward_x100_ci95"][0] <= r["mean_reward_x100"] <= r["mean_reward_x100_ci95"][1]
         assert r["exec_s"] > 0 and r["plan_s"] >= 0 and r["failed"] == 0 and len(r["first10_rewards"]) == E
+        if r["planner_mode"] != "symbolic":  # the defaults: the committed adapter, a grammar that only spells
+            from planner.models import PACKAGED_ADAPTER
+
+            assert r["planner_adapter"] == PACKAGED_ADAPTER.name and r["grammar_steps"] == "present"
+            assert 0 <= r["first_try_shortest"] <= r["first_try_valid"] <= E
     episodes = json.loads((out / "episodes.json").read_text())
     assert len(episodes) == E * n_planners and all(e["plans"] and e["subtasks"] for e in episodes)
     assert len((out / "episodes.csv").read_text().splitlines()) == E * n_planners + 1
@@ -327,6 +332,23 @@ def test_benchmark_attribution_with_a_committed_executor_matches_its_episodes(tm
     row = next(line for line in printed.splitlines()[::-1] if line.startswith("symbolic + distilled"))
     assert row.split()[3:8] == [str(v) for v in (record["failed"], f["invalid_plan"], f["valid_but_wrong_plan"],
                                                   f["executor_failure"], f["timeout"])]  # fmt: skip
+
+
+def test_first_try_counts_only_unrepaired_true_plans_and_shortest_by_the_symbolic_planner():
+    text = scene_text(scene_from_state(two_rooms_loose_key()))
+    shortest = SymbolicPlanner().plan(text).steps
+    detour = ("go to the blue ball",) + tuple(shortest)
+
+    def record(steps, path, valid_true=True):
+        return PlanRecord(round=0, scene_text=text, steps=tuple(steps), path=path, latency_s=0.1, wall_s=0.1,
+                          cached=False, valid=valid_true, valid_true=valid_true)  # fmt: skip
+
+    plans = [record(shortest, "llm_first_try"), record(shortest, "llm_first_try"), record(detour, "llm_first_try"),
+             record(shortest, "repaired"), record(shortest, "fallback"), record(("go to goal",), "llm_first_try", False)]
+    llm = bench.first_try_counts(plans, bench.PlannerSpec("verified"))
+    assert llm == dict(first_try_valid=3, first_try_shortest=2, first_try_shortest_rate=2 / 6)
+    assert set(bench.first_try_counts(plans, bench.PlannerSpec("symbolic")).values()) == {None}
+    assert set(bench.first_try_counts(plans, None).values()) == {None}
 
 
 def test_benchmark_rejects_unknown_names(capsys):
