@@ -228,13 +228,9 @@ def first_try_counts(first_plans: list, planner: PlannerSpec | None) -> dict:
     planner and end-to-end rows."""
     if planner is None or planner.mode == "symbolic":
         return dict(first_try_valid=None, first_try_shortest=None, first_try_shortest_rate=None)
-    symbolic, shortest = SymbolicPlanner(), {}
+    symbolic = SymbolicPlanner()
     first = [p for p in first_plans if p.path == "llm_first_try" and p.valid_true]
-    for plan in first:
-        if plan.scene_text not in shortest:
-            steps = symbolic.plan(plan.scene_text).steps
-            shortest[plan.scene_text] = len(steps) if steps is not None else None
-    n_shortest = sum(len(p.steps) == shortest[p.scene_text] for p in first)
+    n_shortest = sum(len(p.steps) == len(symbolic.plan(p.scene_text).steps or ()) for p in first)
     return dict(first_try_valid=len(first), first_try_shortest=n_shortest,
                 first_try_shortest_rate=n_shortest / len(first_plans) if first_plans else None)
 

@@ -19,6 +19,7 @@ from jaxgrid.build import build_state
 from jaxgrid.constants import DONE, GOAL, LEFT
 from jaxgrid.scene import Door, scene_from_state, scene_text
 from planner.base import ScriptedPlanner
+from planner.models import PACKAGED_ADAPTER
 from planner.scene_io import canonical_text
 from planner.symbolic import SymbolicPlanner
 from planner.verify import verify
@@ -302,8 +303,6 @@ def test_benchmark_end_to_end(tmp_path, capsys):
         assert r["mean_reward_x100_ci95"][0] <= r["mean_reward_x100"] <= r["mean_reward_x100_ci95"][1]
         assert r["exec_s"] > 0 and r["plan_s"] >= 0 and r["failed"] == 0 and len(r["first10_rewards"]) == E
         if r["planner_mode"] != "symbolic":  # the defaults: the committed adapter, a grammar that only spells
-            from planner.models import PACKAGED_ADAPTER
-
             assert r["planner_adapter"] == PACKAGED_ADAPTER.name and r["grammar_steps"] == "present"
             assert 0 <= r["first_try_shortest"] <= r["first_try_valid"] <= E
     episodes = json.loads((out / "episodes.json").read_text())
