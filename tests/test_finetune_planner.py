@@ -146,5 +146,19 @@ def test_a_tiny_run_writes_its_folder_refuses_a_rerun_and_resumes(tmp_path, monk
             np.testing.assert_allclose(started[t][part], np.asarray(saved[t][part]), rtol=1e-3, atol=1e-4)
     with pytest.raises(ValueError, match="rank 2"):
         ft.start_adapter(str(out / "adapter.gguf"), hp, ft.FinetuneConfig(lora_layers=2, lora_rank=4).lora_spec())
+    # an adapter on fewer blocks starts a deeper run: its blocks on top, the added one below at B = 0, so the
+    # adapted model's logits are the file's; more blocks in the file than in the run is refused
+    deeper = ft.FinetuneConfig(lora_layers=3, lora_rank=2, lora_targets="q,down").lora_spec()
+    grown = ft.start_adapter(str(out / "adapter.gguf"), hp, deeper)
+    for t in ("q", "down"):
+        np.testing.assert_array_equal(grown[t]["a"][1:], started[t]["a"])
+        np.testing.assert_array_equal(grown[t]["b"][1:], started[t]["b"])
+        assert not np.any(grown[t]["b"][0]) and np.any(grown[t]["a"][0])
+    _, params = gm.load_gguf(base)
+    tokens = np.arange(1, 9)[None]
+    np.testing.assert_allclose(gm.forward(hp, params, tokens, gm.make_lora(hp, deeper, grown)),
+                               gm.forward(hp, params, tokens, gm.make_lora(hp, spec, started)), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="at least as many"):
+        ft.start_adapter(str(out / "adapter.gguf"), hp, ft.FinetuneConfig(lora_layers=1, lora_rank=2, lora_targets="q,down").lora_spec())
     assert ft.main(flags + ["--out", str(tmp_path / "x"), "--init-adapter", str(tmp_path / "missing.gguf")]) == 2
     assert "no such file" in capsys.readouterr().err

@@ -72,7 +72,8 @@ class FinetuneConfig:
     lora_targets: str = cli.config_field("q,k,v,o,gate,up,down", "the linears that get adapters, comma-separated")
     eval_every: int = cli.config_field(50, "held-out eval every N steps")
     init_adapter: str = cli.config_field("", "start the LoRA from this GGUF adapter ('default': the committed one) "
-                                         "instead of B = 0; its rank, alpha, layers and targets must be this run's")
+                                         "instead of B = 0; its rank, alpha and targets must be this run's, its "
+                                         "blocks the upper ones of --lora-layers (added blocks start at B = 0)")
     seed: int = cli.config_field(1, "scene and initialisation seed (the held-out scenes use seed + 1000)")
 
     def __post_init__(self):
@@ -206,7 +207,7 @@ def prepare(cfg: FinetuneConfig, log=print, resume: bool = False) -> Prepared:
     tok = gm.tokenizer(base)
     spec = cfg.lora_spec()
     gm.lora_start(hp, spec)  # refuse more LoRA layers than the model has, before any data work
-    init_lora = start_adapter(cfg.init_adapter, hp, spec) if cfg.init_adapter and not resume else None
+    init_lora = start_adapter(cfg.init_adapter, hp, spec, jax.random.key(cfg.seed)) if cfg.init_adapter and not resume else None
     exclude = excluded_texts()
     shares = dict(one_step_share=cfg.one_step_share, all_kinds_share=cfg.all_kinds_share, main_share=cfg.main_share)
     heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, exclude=exclude, **shares)
@@ -229,8 +230,11 @@ def step_schedule(cfg: FinetuneConfig, data: list[Encoded]) -> list[np.ndarray]:
             for b in length_sorted(epoch_batches(len(data), cfg.batch_size, cfg.seed, epoch), lengths, cfg.batch_size)]  # fmt: skip
 
 
-def start_adapter(path: str, hp, spec) -> dict:
-    """The LoRA params of an adapter file ("default": the committed one) to continue training from."""
+def start_adapter(path: str, hp, spec, key=None) -> dict:
+    """The LoRA params of an adapter file ("default": the committed one) to continue training from.
+
+    The file may cover fewer blocks than `spec` (same rank, alpha and targets): its blocks stay the upper ones
+    and the blocks added below start as `init_lora` starts (B = 0), so the run starts at the file's model."""
     from planner import gguf_model as gm
     from planner.models import PACKAGED_ADAPTER
 
@@ -238,11 +242,17 @@ def start_adapter(path: str, hp, spec) -> dict:
     if not path.is_file():
         raise ValueError(f"--init-adapter: no such file {path}")
     saved, params = gm.read_lora_adapter(path, hp)
-    if saved != spec:
+    if dataclasses.replace(saved, n_layers=spec.n_layers) != spec or saved.n_layers > spec.n_layers:
         raise ValueError(f"--init-adapter: {path} is rank {saved.rank}, alpha {saved.alpha}, {saved.n_layers} layers, "
-                         f"targets {','.join(saved.targets)}; this run asks for {spec.rank}, {spec.alpha}, {spec.n_layers}, "
-                         f"{','.join(spec.targets)}")  # fmt: skip
-    return jax.tree.map(jnp.asarray, params)
+                         f"targets {','.join(saved.targets)}; this run asks for {spec.rank}, {spec.alpha}, {spec.n_layers} "
+                         f"(at least as many), {','.join(spec.targets)}")  # fmt: skip
+    params = jax.tree.map(jnp.asarray, params)
+    extra = spec.n_layers - saved.n_layers
+    if extra == 0:
+        return params
+    shapes = {t: jax.ShapeDtypeStruct((extra, params[t]["b"].shape[1], params[t]["a"].shape[2]), jnp.float32) for t in spec.targets}
+    fresh = gm.init_lora(jax.random.key(0) if key is None else key, hp, {"layers": shapes}, dataclasses.replace(spec, n_layers=extra))
+    return {t: {p: jnp.concatenate([fresh[t][p], params[t][p]]) for p in ("a", "b")} for t in spec.targets}
 
 
 def _fresh_or_resumed(folder: RunFolder, resume: bool, lora, opt_state, config: dict, log):
