@@ -95,6 +95,22 @@ def view_cells(state: EnvState) -> jax.Array:
     return jnp.where(inside[..., None], cells, WALL_CELL)
 
 
+def visible_cells(state: EnvState, see_through_walls: bool = True) -> jax.Array:
+    """(11, 11) bool [x, y]: the grid cells this step's observation shows (the view square, less
+    what walls and closed doors hide when `see_through_walls` is False)."""
+    offsets = jnp.asarray(VIEW_OFFSETS)[state.agent_dir]
+    xs = state.agent_pos[0] + offsets[..., 0]
+    ys = state.agent_pos[1] + offsets[..., 1]
+    shown = (xs >= 0) & (xs < GRID_SIZE) & (ys >= 0) & (ys < GRID_SIZE)
+    if not see_through_walls:
+        cells = view_cells(state)
+        kind = cells[..., 0]
+        shown = shown & visible_mask(~((kind == WALL) | ((kind == DOOR) & (cells[..., 2] != DOOR_OPEN))))
+    out = jnp.zeros((GRID_SIZE, GRID_SIZE), bool)
+    # out-of-grid view cells are scattered onto a clipped cell with False: `max` keeps any True there
+    return out.at[jnp.clip(xs, 0, GRID_SIZE - 1), jnp.clip(ys, 0, GRID_SIZE - 1)].max(shown)
+
+
 def egocentric_image(state: EnvState, see_through_walls: bool) -> jax.Array:
     """The agent's (7, 7, 3) uint8 view, exactly as MiniGrid's `gen_obs` encodes it."""
     cells = view_cells(state)

@@ -26,6 +26,8 @@ def test_config_checks_and_schedule():
         TINY.replace(oracle_prob=1.0)
     with pytest.raises(ValueError, match="oracle_decay"):
         TINY.replace(oracle_decay=0.0)
+    with pytest.raises(ValueError, match="teacher"):
+        TINY.replace(teacher="human")
     assert TINY.num_updates == 24
     assert float(TINY.oracle_prob_at(0)) == 0.5
     assert float(TINY.oracle_prob_at(6)) == pytest.approx(0.25)
@@ -55,6 +57,21 @@ def test_every_step_is_labelled_with_the_oracles_action(rollout):
     _, traj, _, _ = jax.jit(fns.rollout)(runner)
     np.testing.assert_array_equal(traj.allowed[0], jax.vmap(optimal_actions)(runner.env.env))
     assert traj.allowed[jnp.arange(TINY.num_steps)[:, None], jnp.arange(TINY.num_envs)[None], traj.label].all()
+
+
+@pytest.mark.slow  # a second rollout compile
+def test_the_explorer_teacher_labels_on_what_the_learner_has_seen(rollout):
+    from train import explorer as ex
+
+    runner = rollout[0]
+    fns = imitate.make_imitation(TINY.replace(teacher="explorer", target="shortest"))
+    _, traj, _, _ = jax.jit(fns.rollout)(runner)
+    # the first step's memory is the first view alone
+    memory = jax.vmap(lambda st: ex.remember(ex.initial_memory(ex.FRAME_STACK_WINDOW), st, ex.FRAME_STACK_WINDOW))(runner.env.env)
+    label, allowed = jax.vmap(ex.explorer_decision)(runner.env.env, memory)
+    np.testing.assert_array_equal(traj.label[0], label)
+    np.testing.assert_array_equal(traj.allowed[0], allowed)
+    assert np.any(np.asarray(traj.label[0]) != np.asarray(jax.vmap(oracle_action)(runner.env.env)))
 
 
 @pytest.mark.slow

@@ -33,7 +33,7 @@ from jaxgrid import wrappers as W
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import checkpoint as ckpt
 from train.cli import parse_rooms
-from train.executors import POLICIES, load_executor, oracle_policy, random_policy
+from train.executors import POLICIES, builtin_policy, load_executor
 from train.executors import Executor
 
 EVAL_SEED = 20_260_921
@@ -60,6 +60,10 @@ def eval_layouts(env_params: jaxgrid.EnvParams, keys: jax.Array):
 @functools.lru_cache(maxsize=None)
 def _episodes_fn(policy, env_params: jaxgrid.EnvParams):
     step = jax.vmap(jaxgrid.step, in_axes=(0, 0, 0, None))
+    if isinstance(policy, tuple):  # stateful: (init(states) -> carry, act(params, states, stacked, key, carry))
+        init_carry, act = policy
+    else:
+        init_carry, act = (lambda states: ()), (lambda p, s, o, k, c: (policy(p, s, o, k), c))
 
     @jax.jit
     def run(policy_params, states, obs, key):
@@ -70,18 +74,19 @@ def _episodes_fn(policy, env_params: jaxgrid.EnvParams):
             return (c[0] < env_params.max_steps) & jnp.any(c[3])
 
         def body(c):
-            t, state, stacked, active, reward, length, key = c
+            t, state, stacked, active, reward, length, key, carry = c
             key, k_act, k_env = jax.random.split(key, 3)
-            action = policy(policy_params, state, stacked, k_act)
+            action, carry = act(policy_params, state, stacked, k_act, carry)
             state, obs, r, terminated, truncated, _ = step(jax.random.split(k_env, n), state, action, env_params)
             stacked = jax.vmap(W.stack_push)(stacked, obs)
             reward = reward + jnp.where(active, r, 0.0)
             length = length + active.astype(jnp.int32)
             active = active & ~(terminated | truncated)
-            return t + 1, state, stacked, active, reward, length, key
+            return t + 1, state, stacked, active, reward, length, key, carry
 
-        init = (0, states, stacked, jnp.ones(n, bool), jnp.zeros(n, jnp.float32), jnp.zeros(n, jnp.int32), key)
-        _, _, _, _, reward, length, _ = jax.lax.while_loop(cond, body, init)
+        init = (0, states, stacked, jnp.ones(n, bool), jnp.zeros(n, jnp.float32), jnp.zeros(n, jnp.int32), key,
+                init_carry(states))  # fmt: skip
+        reward, length = jax.lax.while_loop(cond, body, init)[4:6]
         return dict(reward=reward, length=length, mission_id=states.mission_id)
 
     return run
@@ -89,7 +94,8 @@ def _episodes_fn(policy, env_params: jaxgrid.EnvParams):
 
 def run_episodes(policy, policy_params, env_params: jaxgrid.EnvParams, layouts, key: jax.Array) -> dict:
     """Play each layout's episode to its end (or max_steps) with `policy` (a hashable function
-    (policy_params, states, stacked obs, key) -> actions). Returns (E,) NumPy arrays: reward,
+    (policy_params, states, stacked obs, key) -> actions, or a stateful pair (init(states) -> carry,
+    act(policy_params, states, stacked obs, key, carry) -> (actions, carry))). Returns (E,) NumPy arrays: reward,
     length, mission_id. Compiled once per (policy, env params)."""
     states, obs = layouts
     return jax.device_get(_episodes_fn(policy, env_params)(policy_params, states, obs, key))
@@ -153,7 +159,7 @@ def evaluate(
             raise ValueError("--policy model needs a checkpoint path")
         executor, source = load_executor("model", checkpoint)  # before the episode loop compiles: a bad path fails fast
     else:
-        executor, source = Executor(policy, oracle_policy if policy == "oracle" else random_policy), {}
+        executor, source = Executor(policy, builtin_policy(policy, env_params)), {}
     layouts = eval_layouts(env_params, eval_keys(task, episodes, seed))
     meta = dict(policy=policy, task=task, episodes=episodes, eval_seed=seed, **source)
     result = run_episodes(executor.policy, executor.params, env_params, layouts, jax.random.key(seed))
@@ -165,7 +171,9 @@ def main(argv=None) -> int:
     p.add_argument("checkpoint", nargs="?", default=None, help="run directory, its ckpt/ folder or a step directory")
     p.add_argument("--task", choices=jaxgrid.TASKS, default=None, help="default: the task the checkpoint was trained on")
     p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--policy", choices=POLICIES, default="model")
+    p.add_argument("--policy", choices=POLICIES, default="model",
+                   help="model (the checkpoint), oracle (BFS on the full state), explorer (its search on the cells of the "
+                        "last 4 views), explorer-all (on every view so far), random (default: model)")  # fmt: skip
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="eval seed (keep the default to compare with reported numbers)")
     p.add_argument("--rooms", type=parse_rooms, default=None, metavar="N[,N...]",
                    help="room counts, e.g. 1 or 2,3,4 (default: the task's)")

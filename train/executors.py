@@ -1,7 +1,8 @@
 """Executors: a checkpoint or a name turned into the batched policy the eval and plan loops run.
 
 A policy is a hashable function (policy_params, env states (E,), stacked obs (E,), key) ->
-actions (E,) int32; an `Executor` pairs one with its parameters.
+actions (E,) int32 (train/evaluate.py's loop also takes a stateful pair, as the explorer's);
+an `Executor` pairs one with its parameters.
 train/evaluate.py plays them on fixed eval episodes, train/hierarchy.py under a planner,
 and benchmarks/ build theirs here (`make_executor`).
 """
@@ -17,10 +18,11 @@ import jax.numpy as jnp
 
 import jaxgrid
 from train import checkpoint as ckpt
+from train.explorer import FRAME_STACK_WINDOW, explorer_policy
 from train.network import ActorCritic, NetworkConfig, init_params
 from train.oracle import oracle_action
 
-POLICIES = ("model", "oracle", "random")
+POLICIES = ("model", "oracle", "explorer", "explorer-all", "random")
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,14 @@ def oracle_policy(policy_params, state, obs, key):
 
 def random_policy(policy_params, state, obs, key):
     return jax.random.randint(key, state.step_count.shape, 0, jaxgrid.NUM_ACTIONS)
+
+
+def builtin_policy(name: str, env_params: jaxgrid.EnvParams):
+    """The policy of a POLICIES name other than "model": the oracle, the expert on the frame stack's views
+    (`explorer`) or on every view since the start (`explorer-all`, train/explorer.py), or random."""
+    if name in ("explorer", "explorer-all"):
+        return explorer_policy(FRAME_STACK_WINDOW if name == "explorer" else 0, env_params.see_through_walls)
+    return {"oracle": oracle_policy, "random": random_policy}[name]
 
 
 # --- checkpoints -------------------------------------------------------------------------

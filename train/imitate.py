@@ -8,7 +8,9 @@
 stack. Every update, the envs are stepped by a mixture of the two (the oracle's action with
 probability `oracle_prob`, decaying linearly to 0 over the first `oracle_decay` of the run,
 else the learner's own, greedy by default: the behaviour that is evaluated), and every visited
-state is labelled with the oracle's action and its set of equally short actions. The learner
+state is labelled with the oracle's action and its set of equally short actions (`--teacher
+explorer`: train/explorer.py's expert on the cells of the last 4 views, what the frame stack
+shows; its memory starts afresh at every episode and every rollout of `num_steps`). The learner
 is then trained on that batch for `num_epochs` x `num_minibatches` Adam steps of cross-entropy
 to the label (smoothed by `label_smoothing`), or with `--target shortest` of -log the
 probability of the set, so the data always comes from the learner's current state distribution
@@ -43,6 +45,7 @@ from jaxgrid import wrappers as W
 from train import curves, update_loop
 from train.cli import config_field
 from train.network import ActorCritic
+from train.explorer import FRAME_STACK_WINDOW, explorer_decision, initial_memory, remember
 from train.oracle import oracle_decision
 from train.ppo_algorithm import gae, learning_rate, shuffled_indices
 from train.ppo_config import PPOConfig
@@ -59,6 +62,9 @@ class ImitateConfig(PPOConfig):
     target: str = config_field("oracle", "what the learner imitates: the oracle's one action (cross-entropy, smoothed) "
                                "or the set of its equally short actions (-log of their total probability)",
                                choices=("oracle", "shortest"))  # fmt: skip
+    teacher: str = config_field("oracle", "who labels: the BFS oracle on the full state, or train/explorer.py's expert on "
+                                "the cells of the frame stack's views (it sees what the learner sees)",
+                                choices=("oracle", "explorer"))  # fmt: skip
     label_smoothing: float = config_field(0.02, "label smoothing of the oracle's one-hot action (target oracle)")
     vf_coef: float = config_field(0.5, "weight of the critic's regression on the GAE returns")
     num_epochs: int = config_field(16, "epochs over each batch: labels are dear (the oracle), Adam steps cheap",
@@ -73,6 +79,8 @@ class ImitateConfig(PPOConfig):
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
         if self.target not in ("oracle", "shortest"):
             raise ValueError(f"target must be oracle or shortest, got {self.target!r}")
+        if self.teacher not in ("oracle", "explorer"):
+            raise ValueError(f"teacher must be oracle or explorer, got {self.teacher!r}")
         if not 0.0 < self.oracle_decay <= 1.0:
             raise ValueError(f"oracle_decay must be in (0, 1], got {self.oracle_decay}")
 
@@ -105,12 +113,22 @@ def rollout(s: UpdateSetup, runner: Runner):
     vstep = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
     beta = cfg.oracle_prob_at(runner.update)
 
+    see_through = s.env_params.see_through_walls
+    fresh = initial_memory(FRAME_STACK_WINDOW)
+
+    def teach(env_state, memory):
+        """The teacher's (label, allowed); the explorer's memory starts afresh at each episode and each rollout."""
+        if cfg.teacher == "oracle":
+            return (*jax.vmap(oracle_decision)(env_state), memory)
+        memory = jax.vmap(lambda m, st: remember(m, st, FRAME_STACK_WINDOW, see_through))(memory, env_state)
+        return (*jax.vmap(explorer_decision)(env_state, memory), memory)
+
     def step(carry, _):
-        env, ep_return, ep_length, boot_obs, key = carry
+        env, ep_return, ep_length, boot_obs, memory, key = carry
         key, k_act, k_mix, k_env = jax.random.split(key, 4)
         pi, value = s.model.apply({"params": params}, env.obs, table)
         mine = jnp.argmax(pi.logits, axis=-1) if cfg.learner_greedy else pi.sample(seed=k_act)
-        label, allowed = jax.vmap(oracle_decision)(env.env)
+        label, allowed, memory = teach(env.env, memory)
         if cfg.target == "oracle":
             allowed = jax.nn.one_hot(label, allowed.shape[-1], dtype=bool)
         action = jnp.where(jax.random.uniform(k_mix, (n_envs,)) < beta, label, mine).astype(jnp.int32)
@@ -121,11 +139,13 @@ def rollout(s: UpdateSetup, runner: Runner):
         ep_return, ep_length = ep_return + reward, ep_length + 1
         rec = Labelled(env.obs, label, allowed, mine.astype(jnp.int32), value, reward, terminated, truncated, ep_return, ep_length)
         ended = terminated | truncated
-        return (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot_obs, key), rec
+        memory = jnp.where(ended[:, None, None, None], fresh, memory)
+        return (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot_obs, memory, key), rec
 
     key, k_roll = jax.random.split(runner.key)
-    carry0 = (runner.env, runner.ep_return, runner.ep_length, runner.env.obs, k_roll)
-    (env, ep_return, ep_length, boot_obs, _), traj = jax.lax.scan(step, carry0, None, cfg.num_steps)
+    memory0 = s.constrain(jnp.broadcast_to(fresh, (n_envs, *fresh.shape)), P("data"))
+    carry0 = (runner.env, runner.ep_return, runner.ep_length, runner.env.obs, memory0, k_roll)
+    (env, ep_return, ep_length, boot_obs, _, _), traj = jax.lax.scan(step, carry0, None, cfg.num_steps)
     last_value = s.model.apply({"params": params}, env.obs, table, method=ActorCritic.value)
     boot_value = s.model.apply({"params": params}, boot_obs, table, method=ActorCritic.value)
     _, returns = gae(traj.reward, traj.value, traj.terminated, traj.truncated, boot_value, last_value,

@@ -205,14 +205,15 @@ def _by_front_cell(front_kind):
     )
 
 
-def _decision(state: EnvState, early_stop: bool):
+def _decision(state: EnvState, early_stop: bool, objective_fn=None):
     """The pieces of the expert's choice in `state`: (finished, at_target, the action there,
-    q = step cost + distance after forward / left / right, whether forward must toggle a door)."""
+    q = step cost + distance after forward / left / right, whether forward must toggle a door).
+    `objective_fn(state, cost)` replaces `objective` (train/explorer.py's expert on what it saw)."""
     cost = enter_costs(state)
     ax, ay, ad = state.agent_pos[0], state.agent_pos[1], state.agent_dir
     agent = jnp.zeros(cost.shape, bool).at[ax, ay].set(True)
     standable = (cost < INF) | agent
-    targets, final_action, finished = objective(state, cost)
+    targets, final_action, finished = (objective if objective_fn is None else objective_fn)(state, cost)
     goals = target_poses(targets, standable)
     front = state.agent_pos + jnp.asarray(DIR_TO_VEC)[ad]
     fx, fy = front[0], front[1]
@@ -243,10 +244,10 @@ def optimal_actions(state: EnvState, early_stop: bool = True) -> jax.Array:
     return oracle_decision(state, early_stop)[1]
 
 
-def oracle_decision(state: EnvState, early_stop: bool = True) -> tuple[jax.Array, jax.Array]:
+def oracle_decision(state: EnvState, early_stop: bool = True, objective_fn=None) -> tuple[jax.Array, jax.Array]:
     """(the expert's action () int32, the (7,) bool set of equally short actions) from one search.
     Ties between moves are broken forward (or toggle, a door in the way), left, right."""
-    finished, at_target, act, q, door_in_way = _decision(state, early_stop)
+    finished, at_target, act, q, door_in_way = _decision(state, early_stop, objective_fn)
     best = jnp.argmin(q)  # ties: forward first
     move = jnp.array([FORWARD, LEFT, RIGHT])[best]
     move = jnp.where((best == 0) & door_in_way, TOGGLE, move)
