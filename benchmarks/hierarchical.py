@@ -19,7 +19,8 @@ shortest plan). The attribution table counts each LLM row's first plans that wer
 repair or fallback, and of those the ones as short as the symbolic plan (`first_try_*` in --json).
 Executors: `all`, `distilled`, `moe`, `plan_tuned`, `complex` (checkpoints; `NAME=PATH` overrides
 the default checkpoints/NAME; a missing checkpoint skips its rows with a note), `oracle` (the BFS
-expert of train/oracle.py on the true state: a perfect executor). `moe` is the original's
+expert of train/oracle.py on the true state: a perfect executor), `explorer` and `explorer-all` (its
+search on the cells of the last 4 views or of every view, train/explorer.py). `moe` is the original's
 mixture of experts (train/moe.py: a mission gate over four frozen experts). `plan_tuned` is ours, beyond
 the paper: the distilled executor fine-tuned with PPO on the subtask hand-overs of complex
 missions (train/plan_states.py). The default rows are the paper's table and its ceilings:
@@ -71,7 +72,8 @@ from train.hierarchy import LoopConfig, run_hierarchical  # noqa: E402
 
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")
-EXECUTORS = ("all", "distilled", "moe", "plan_tuned", "complex", "oracle")
+EXECUTORS = ("all", "distilled", "moe", "plan_tuned", "complex", "oracle", "explorer", "explorer-all")
+EXPERTS = ("oracle", "explorer", "explorer-all")  # no checkpoint
 CHECKPOINT_DEFAULTS = {name: f"checkpoints/{name}" for name in ("all", "distilled", "moe", "plan_tuned", "complex")}
 DEFAULT_PLANNERS = "verified,symbolic"
 DEFAULT_EXECUTORS = "all,distilled,moe,plan_tuned,complex,oracle"
@@ -140,15 +142,15 @@ class Row:
 
 
 def parse_executors(text: str) -> dict[str, str | None]:
-    """'all,distilled=PATH,oracle' -> {name: checkpoint path (None for oracle)}."""
+    """'all,distilled=PATH,oracle' -> {name: checkpoint path (None for the experts)}."""
     out = {}
     for item in filter(None, (part.strip() for part in text.split(","))):
         name, _, path = item.partition("=")
         if name not in EXECUTORS:
             raise UsageError(f"unknown executor {name!r}; choose from {', '.join(EXECUTORS)} (NAME=PATH for a checkpoint)")
-        if name == "oracle" and path:
-            raise UsageError("the oracle executor takes no checkpoint")
-        out[name] = None if name == "oracle" else (path or CHECKPOINT_DEFAULTS[name])
+        if name in EXPERTS and path:
+            raise UsageError(f"the {name} executor takes no checkpoint")
+        out[name] = None if name in EXPERTS else (path or CHECKPOINT_DEFAULTS[name])
     if not out:
         raise UsageError("--executor names no executor")
     return out

@@ -33,7 +33,7 @@ from jaxgrid import wrappers as W
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND
 from train import checkpoint as ckpt
 from train.cli import parse_rooms
-from train.executors import POLICIES, builtin_policy, load_executor
+from train.executors import POLICIES, builtin_policy, load_executor, stateful
 from train.executors import Executor
 
 EVAL_SEED = 20_260_921
@@ -60,10 +60,7 @@ def eval_layouts(env_params: jaxgrid.EnvParams, keys: jax.Array):
 @functools.lru_cache(maxsize=None)
 def _episodes_fn(policy, env_params: jaxgrid.EnvParams):
     step = jax.vmap(jaxgrid.step, in_axes=(0, 0, 0, None))
-    if isinstance(policy, tuple):  # stateful: (init(states) -> carry, act(params, states, stacked, key, carry))
-        init_carry, act = policy
-    else:
-        init_carry, act = (lambda states: ()), (lambda p, s, o, k, c: (policy(p, s, o, k), c))
+    init_carry, act = stateful(policy)
 
     @jax.jit
     def run(policy_params, states, obs, key):

@@ -60,6 +60,15 @@ def random_policy(policy_params, state, obs, key):
     return jax.random.randint(key, state.step_count.shape, 0, jaxgrid.NUM_ACTIONS)
 
 
+@functools.lru_cache(maxsize=None)
+def stateful(policy):
+    """Any policy as the stateful pair (init(states) -> carry, act(params, states, stacked, key, carry) ->
+    (actions, carry)) the episode loops run; a plain policy gets an empty carry. Cached: the pair keys compiles."""
+    if isinstance(policy, tuple):
+        return policy
+    return (lambda states: ()), (lambda p, s, o, k, c: (policy(p, s, o, k), c))
+
+
 def builtin_policy(name: str, env_params: jaxgrid.EnvParams):
     """The policy of a POLICIES name other than "model": the oracle, the expert on the frame stack's views
     (`explorer`) or on every view since the start (`explorer-all`, train/explorer.py), or random."""
@@ -103,10 +112,12 @@ def load_executor(name: str, path) -> tuple[Executor, dict]:
 
 
 def make_executor(name: str, path: str | None) -> tuple[Executor | None, dict | str]:
-    """"oracle" (no checkpoint) or a checkpoint's executor -> (Executor, metadata), or
+    """"oracle" or "explorer"/"explorer-all" (no checkpoint) or a checkpoint's executor -> (Executor, metadata), or
     (None, "skipped: <reason>") when the checkpoint cannot be loaded."""
     if name == "oracle":
         return Executor("oracle", oracle_policy), dict(checkpoint=None)
+    if name in ("explorer", "explorer-all"):
+        return Executor(name, builtin_policy(name, jaxgrid.EnvParams())), dict(checkpoint=None)
     try:
         return load_executor(name, path)
     except ckpt.CheckpointError as err:

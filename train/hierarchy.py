@@ -44,7 +44,7 @@ from jaxgrid import wrappers as W
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND, MISSION_TO_ID, MISSIONS
 from jaxgrid.scene import scene_from_state, scene_text
 from train.episode_log import EpisodeLog, PlanRecord, SubtaskOutcome, attribute
-from train.executors import Executor
+from train.executors import Executor, stateful
 
 # re-exported: the loop's callers read its results with these (train.episode_log is their home)
 from train.episode_log import ATTRIBUTIONS, EXECUTOR, INVALID_PLAN, TIMEOUT_FAIL, replay  # noqa: F401
@@ -98,6 +98,7 @@ class Rollout:
     done_success: jax.Array
     actions: jax.Array
     missions: jax.Array
+    policy_carry: object = ()  # a stateful executor's memory (train/executors.py `stateful`), carried across subtasks
 
 
 def select_rows(mask, new, old):
@@ -105,7 +106,8 @@ def select_rows(mask, new, old):
     return jax.tree.map(lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
-def init_rollout(states: jaxgrid.EnvState, obs: jaxgrid.Observation, max_steps: int, plan_width: int = PLAN_WIDTH) -> Rollout:
+def init_rollout(states: jaxgrid.EnvState, obs: jaxgrid.Observation, max_steps: int, plan_width: int = PLAN_WIDTH,
+                 policy_carry=()) -> Rollout:  # fmt: skip
     """The batch before its first plan: every env waits for one (status PLAN_OUT)."""
     n = states.step_count.shape[0]
     return Rollout(
@@ -120,6 +122,7 @@ def init_rollout(states: jaxgrid.EnvState, obs: jaxgrid.Observation, max_steps: 
         done_success=jnp.zeros((n, plan_width), bool),
         actions=jnp.full((n, max_steps), -1, jnp.int32),
         missions=jnp.full((n, max_steps), -1, jnp.int32),
+        policy_carry=policy_carry,
     )
 
 
@@ -155,6 +158,7 @@ def _segment_fn(policy, env_params: jaxgrid.EnvParams, reset_stack: bool):
     step = jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None))
     set_mission = jax.vmap(jaxgrid.set_mission, in_axes=(0, 0, None))
     push = jax.vmap(W.stack_push)
+    act = stateful(policy)[1]
 
     def segment(policy_params, ro: Rollout, key):
         n = ro.k.shape[0]
@@ -165,7 +169,8 @@ def _segment_fn(policy, env_params: jaxgrid.EnvParams, reset_stack: bool):
             ro, key = carry
             key, k_act = jax.random.split(key)
             active = ro.status == RUNNING
-            action = policy(policy_params, ro.env, ro.obs, k_act).astype(jnp.int32)
+            action, carry = act(policy_params, ro.env, ro.obs, k_act, ro.policy_carry)
+            action = action.astype(jnp.int32)
             t = jnp.where(active, ro.env.step_count, t_max)  # out of range: the write is dropped
             actions = ro.actions.at[rows, t].set(action, mode="drop")
             missions = ro.missions.at[rows, t].set(ro.env.mission_id, mode="drop")
@@ -197,6 +202,7 @@ def _segment_fn(policy, env_params: jaxgrid.EnvParams, reset_stack: bool):
                 done_success=done_success,
                 actions=actions,
                 missions=missions,
+                policy_carry=select_rows(active, carry, ro.policy_carry),
             )
             return new, key
 
@@ -359,7 +365,7 @@ def run_hierarchical(
     end_to_end = planner is None
     max_replans = 0 if end_to_end else config.max_replans
     missions = np.asarray(jax.device_get(states.mission_id))
-    ro = init_rollout(states, obs, params.max_steps, config.plan_width)
+    ro = init_rollout(states, obs, params.max_steps, config.plan_width, stateful(executor.policy)[0](states))
     assign = _assign_fn(params, config.reset_stack)
     segment = _segment_fn(executor.policy, params, config.reset_stack)
     compiled = None
