@@ -154,6 +154,26 @@ def test_done_switches_subtask_and_an_exhausted_plan_is_replanned():
     assert planner.texts[0] == jaxgrid.describe(two_rooms_loose_key())
 
 
+def _counting_policy_init(states):
+    return jnp.zeros(states.step_count.shape, jnp.int32)
+
+
+def _counting_policy_act(policy_params, state, obs, key, count):
+    """A stateful executor: `done` on its 3rd and 4th steps (its own count, carried), else turn left."""
+    return jnp.where((count == 2) | (count == 3), DONE, LEFT), count + 1
+
+
+@pytest.mark.slow
+def test_a_stateful_executor_keeps_its_memory_across_subtasks():
+    layouts = batch([two_rooms_loose_key()] * E)
+    planner = ScriptedPlanner("1. pick up red key\n2. toggle red door\n3. go to goal")
+    executor = Executor("counting", (_counting_policy_init, _counting_policy_act))
+    logs, _ = run_hierarchical(executor, planner, verify, PARAMS, layouts, jax.random.key(0), LoopConfig(max_replans=0))
+    for log in logs:  # carried over the hand-over at step 3, the count says done again at step 4; never after
+        assert [(o.index, o.outcome, o.step) for o in log.subtasks] == [(0, "failed", 3), (1, "failed", 4),
+                                                                         (2, "timeout", PARAMS.max_steps)]  # fmt: skip
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("reset_stack", [False, True])
 def test_frame_stack_carries_over_between_subtasks_unless_reset(reset_stack):
