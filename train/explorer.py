@@ -30,9 +30,10 @@ from jaxgrid.constants import EMPTY, GOAL, GRID_SIZE
 from jaxgrid.missions import GOTO_GOAL, MISSION_KIND
 from jaxgrid.observation import visible_cells
 from jaxgrid.state import EnvState
+from jaxgrid.wrappers import N_FRAMES
 from train.oracle import INF, flood, objective, oracle_decision
 
-FRAME_STACK_WINDOW = 4  # jaxgrid.wrappers.N_FRAMES: what the executor's observation spans
+FRAME_STACK_WINDOW = N_FRAMES  # what the executor's observation spans
 _BORDER = np.zeros((GRID_SIZE, GRID_SIZE), bool)
 _BORDER[[0, -1], :] = _BORDER[:, [0, -1]] = True
 
