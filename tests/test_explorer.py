@@ -105,3 +105,19 @@ def test_it_finishes_generated_subtasks_never_faster_than_the_oracle():
     assert (everything["length"] >= oracle["length"]).all() and (window["length"] >= oracle["length"]).all()
     assert everything["length"].sum() > oracle["length"].sum()  # it does search
     assert window["reward"].mean() > 0.75 and window["length"].sum() >= everything["length"].sum()
+
+
+@pytest.mark.slow  # two episode-loop compiles
+def test_the_memory_benchmark_rows(capsys):
+    from benchmarks import explorer_memory as em
+
+    records = em.measure(["goto_goal"], [0], episodes=16, log=lambda m: None)
+    assert [(r["task"], r["expert"], r["window_views"]) for r in records] == [
+        ("goto_goal", "oracle", None), ("goto_goal", "explorer, every view", 0)]
+    oracle, explorer = records
+    assert explorer["reward_x100"] <= oracle["reward_x100"] and explorer["success_pct"] == 100.0
+    table = em.format_table(records)
+    assert "explorer, every view" in table and f"{oracle['reward_x100']:.1f}" in table
+    with pytest.raises(SystemExit):
+        em.main(["--windows", "-1"])
+    assert "--windows" in capsys.readouterr().err
