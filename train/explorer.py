@@ -53,9 +53,14 @@ def remember(memory: jax.Array, state: EnvState, window: int, see_through_walls:
     return jnp.concatenate([view[None], memory[:-1]])
 
 
+def known_cells(memory: jax.Array) -> jax.Array:
+    """(11, 11) bool: the cells of the remembered views and the outer wall."""
+    return memory.any(0) | jnp.asarray(_BORDER)
+
+
 def believed_state(state: EnvState, memory: jax.Array) -> EnvState:
-    """`state` with every cell outside memory and the outer wall replaced by floor."""
-    known = memory.any(0) | jnp.asarray(_BORDER)
+    """`state` with every cell outside `known_cells` replaced by floor."""
+    known = known_cells(memory)
     floor = jnp.array([EMPTY, 0, 0], state.grid.dtype)
     return state.replace(grid=jnp.where(known[..., None], state.grid, floor))
 
@@ -78,9 +83,7 @@ def _objective_on(known: jax.Array):
 def explorer_decision(state: EnvState, memory: jax.Array) -> tuple[jax.Array, jax.Array]:
     """(action () int32, (7,) bool equally short actions) on the belief of `memory` (which must already
     hold this step's view: `remember` first). One env; vmap for many."""
-    belief = believed_state(state, memory)
-    known = memory.any(0) | jnp.asarray(_BORDER)
-    return oracle_decision(belief, True, _objective_on(known))
+    return oracle_decision(believed_state(state, memory), True, _objective_on(known_cells(memory)))
 
 
 def explorer_action(state: EnvState, memory: jax.Array) -> jax.Array:
