@@ -44,8 +44,8 @@ from jax.sharding import PartitionSpec as P
 from jaxgrid import wrappers as W
 from train import curves, update_loop
 from train.cli import config_field
-from train.network import ActorCritic
 from train.explorer import FRAME_STACK_WINDOW, explorer_decision, initial_memory, remember
+from train.network import ActorCritic
 from train.oracle import oracle_decision
 from train.ppo_algorithm import gae, learning_rate, shuffled_indices
 from train.ppo_config import PPOConfig
