@@ -66,14 +66,13 @@ from planner.symbolic import SymbolicPlanner  # noqa: E402
 from planner.verify import verify  # noqa: E402
 from train.evaluate import EVAL_SEED, eval_keys, eval_layouts, summarize  # noqa: E402
 from train.episode_log import ATTRIBUTIONS, EXECUTOR, TIMEOUT_FAIL  # noqa: E402
-from train.executors import make_executor  # noqa: E402
+from train.executors import EXPERTS, make_executor  # noqa: E402
 from train.executors import Executor  # noqa: E402
 from train.hierarchy import LoopConfig, run_hierarchical  # noqa: E402
 
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")
-EXECUTORS = ("all", "distilled", "moe", "plan_tuned", "complex", "oracle", "explorer", "explorer-all")
-EXPERTS = ("oracle", "explorer", "explorer-all")  # no checkpoint
+EXECUTORS = ("all", "distilled", "moe", "plan_tuned", "complex", *EXPERTS)
 CHECKPOINT_DEFAULTS = {name: f"checkpoints/{name}" for name in ("all", "distilled", "moe", "plan_tuned", "complex")}
 DEFAULT_PLANNERS = "verified,symbolic"
 DEFAULT_EXECUTORS = "all,distilled,moe,plan_tuned,complex,oracle"

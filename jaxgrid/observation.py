@@ -85,39 +85,43 @@ def visible_mask(transparent: jax.Array) -> jax.Array:
     return (visible_rows[None, :] & jnp.asarray(_BITS)[:, None]) != 0
 
 
-def view_cells(state: EnvState) -> jax.Array:
-    """(7, 7, 3) grid cells under the view, out-of-grid cells as walls (before occlusion)."""
+def _view_coords(state: EnvState):
+    """(xs, ys, inside): the world coordinates of the 49 view cells (7, 7) each, clipped into the grid, and
+    whether each lies inside it."""
     offsets = jnp.asarray(VIEW_OFFSETS)[state.agent_dir]
     xs = state.agent_pos[0] + offsets[..., 0]
     ys = state.agent_pos[1] + offsets[..., 1]
     inside = (xs >= 0) & (xs < GRID_SIZE) & (ys >= 0) & (ys < GRID_SIZE)
-    cells = state.grid[jnp.clip(xs, 0, GRID_SIZE - 1), jnp.clip(ys, 0, GRID_SIZE - 1)]
-    return jnp.where(inside[..., None], cells, WALL_CELL)
+    return jnp.clip(xs, 0, GRID_SIZE - 1), jnp.clip(ys, 0, GRID_SIZE - 1), inside
+
+
+def view_cells(state: EnvState) -> jax.Array:
+    """(7, 7, 3) grid cells under the view, out-of-grid cells as walls (before occlusion)."""
+    xs, ys, inside = _view_coords(state)
+    return jnp.where(inside[..., None], state.grid[xs, ys], WALL_CELL)
+
+
+def _unoccluded(cells: jax.Array) -> jax.Array:
+    """(7, 7) bool: the view cells that walls and closed doors leave visible (MiniGrid's occlusion)."""
+    kind = cells[..., 0]
+    return visible_mask(~((kind == WALL) | ((kind == DOOR) & (cells[..., 2] != DOOR_OPEN))))
 
 
 def visible_cells(state: EnvState, see_through_walls: bool = True) -> jax.Array:
     """(11, 11) bool [x, y]: the grid cells this step's observation shows (the view square, less
     what walls and closed doors hide when `see_through_walls` is False)."""
-    offsets = jnp.asarray(VIEW_OFFSETS)[state.agent_dir]
-    xs = state.agent_pos[0] + offsets[..., 0]
-    ys = state.agent_pos[1] + offsets[..., 1]
-    shown = (xs >= 0) & (xs < GRID_SIZE) & (ys >= 0) & (ys < GRID_SIZE)
+    xs, ys, shown = _view_coords(state)
     if not see_through_walls:
-        cells = view_cells(state)
-        kind = cells[..., 0]
-        shown = shown & visible_mask(~((kind == WALL) | ((kind == DOOR) & (cells[..., 2] != DOOR_OPEN))))
-    out = jnp.zeros((GRID_SIZE, GRID_SIZE), bool)
-    # out-of-grid view cells are scattered onto a clipped cell with False: `max` keeps any True there
-    return out.at[jnp.clip(xs, 0, GRID_SIZE - 1), jnp.clip(ys, 0, GRID_SIZE - 1)].max(shown)
+        shown = shown & _unoccluded(view_cells(state))
+    # out-of-grid view cells land on a clipped cell with False: `max` keeps any True there
+    return jnp.zeros((GRID_SIZE, GRID_SIZE), bool).at[xs, ys].max(shown)
 
 
 def egocentric_image(state: EnvState, see_through_walls: bool) -> jax.Array:
     """The agent's (7, 7, 3) uint8 view, exactly as MiniGrid's `gen_obs` encodes it."""
     cells = view_cells(state)
     if not see_through_walls:
-        kind = cells[..., 0]
-        opaque = (kind == WALL) | ((kind == DOOR) & (cells[..., 2] != DOOR_OPEN))
-        visible = visible_mask(~opaque)
+        visible = _unoccluded(cells)
     carried = jnp.where(
         state.carrying[0] > 0,
         jnp.stack([state.carrying[0], state.carrying[1], jnp.uint8(0)]),

@@ -23,6 +23,7 @@ from train.network import ActorCritic, NetworkConfig, init_params
 from train.oracle import oracle_action
 
 POLICIES = ("model", "oracle", "explorer", "explorer-all", "random")
+EXPERTS = ("oracle", "explorer", "explorer-all")  # executors that need no checkpoint
 
 
 @dataclass(frozen=True)
@@ -72,7 +73,7 @@ def stateful(policy):
 def builtin_policy(name: str, env_params: jaxgrid.EnvParams):
     """The policy of a POLICIES name other than "model": the oracle, the expert on the frame stack's views
     (`explorer`) or on every view since the start (`explorer-all`, train/explorer.py), or random."""
-    if name in ("explorer", "explorer-all"):
+    if name in EXPERTS[1:]:
         return explorer_policy(FRAME_STACK_WINDOW if name == "explorer" else 0, env_params.see_through_walls)
     return {"oracle": oracle_policy, "random": random_policy}[name]
 
@@ -112,11 +113,9 @@ def load_executor(name: str, path) -> tuple[Executor, dict]:
 
 
 def make_executor(name: str, path: str | None) -> tuple[Executor | None, dict | str]:
-    """"oracle" or "explorer"/"explorer-all" (no checkpoint) or a checkpoint's executor -> (Executor, metadata), or
+    """One of EXPERTS (no checkpoint) or a checkpoint's executor -> (Executor, metadata), or
     (None, "skipped: <reason>") when the checkpoint cannot be loaded."""
-    if name == "oracle":
-        return Executor("oracle", oracle_policy), dict(checkpoint=None)
-    if name in ("explorer", "explorer-all"):
+    if name in EXPERTS:
         return Executor(name, builtin_policy(name, jaxgrid.EnvParams())), dict(checkpoint=None)
     try:
         return load_executor(name, path)

@@ -95,8 +95,8 @@ def explorer_policy(window: int, see_through_walls: bool = True):
     """A stateful batched policy for train/evaluate.py's loop: (init, act) with memory as the carry."""
 
     def init(states: EnvState) -> jax.Array:
-        n = states.step_count.shape[0]
-        return jnp.broadcast_to(initial_memory(window), (n, *initial_memory(window).shape))
+        fresh = initial_memory(window)
+        return jnp.broadcast_to(fresh, (states.step_count.shape[0], *fresh.shape))
 
     def act(policy_params, states, stacked, key, memory):
         memory = jax.vmap(lambda m, s: remember(m, s, window, see_through_walls))(memory, states)
