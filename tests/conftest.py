@@ -18,11 +18,47 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 # Compiled programs are kept on disk (keyed by program, jax version and flags, so never stale): a CLI test's
 # subprocesses (a run, then its resume) reuse each other's compiles, and a second run of the suite skips most.
-# The pytest processes only read it: serialising executables in a process that has compiled hundreds of programs
-# crashed the whole session once (a segfault in jax 0.10.2's cache write, CI 2026-12-17), which costs every test
-# after it, where a crash in a subprocess fails one test. Set JAX_COMPILATION_CACHE_DIR to move it; .cache/ is
-# git-ignored.
+# The pytest processes only read it: a crash there costs every test after it, where a crash in a subprocess
+# fails one test, and a process that had compiled hundreds of programs did crash once in XLA's compile (CI
+# 2026-12-17; first blamed on the cache write, it is the mapping limit below). Set JAX_COMPILATION_CACHE_DIR to
+# move it; .cache/ is git-ignored.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parent.parent / ".cache" / "jax-tests"))
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))  # read, never write (see above)
 
+
+
+# Every XLA:CPU executable a process keeps holds memory mappings of its own (about 5,000 for test_ppo_train.py's
+# programs), and Linux refuses a process more than vm.max_map_count of them (65,530 by default); past that, XLA's
+# next compile dies in a segfault. One process running the whole suite got there at 86% (2026-12-20; a CI run crashed
+# the same way on 2026-12-17). So between test files, once the count passes a third of the limit, the compiled
+# programs are dropped: the files after it recompile what they share with earlier ones, and no process nears the limit.
+_MAPS = Path("/proc/self/maps")
+_MAX_MAP_COUNT = Path("/proc/sys/vm/max_map_count")
+
+
+def memory_mappings() -> int | None:
+    """This process's count of memory mappings, or None where /proc does not say (not Linux)."""
+    try:
+        with _MAPS.open() as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return None
+
+
+def _map_limit() -> int:
+    try:
+        return int(_MAX_MAP_COUNT.read_text())
+    except (OSError, ValueError):
+        return 65530
+
+
+MAPPINGS_BEFORE_CLEARING = _map_limit() // 3
+
+
+def pytest_runtest_teardown(item, nextitem):
+    if nextitem is not None and nextitem.path == item.path:
+        return
+    count = memory_mappings()
+    if count is not None and count > MAPPINGS_BEFORE_CLEARING:
+        jax.clear_caches()
