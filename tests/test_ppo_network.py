@@ -31,16 +31,6 @@ def obs6():
     return jax.vmap(W.stack_first)(jax.jit(jax.vmap(jaxgrid.observe))(states))
 
 
-def _eqns(jaxpr):
-    for eqn in jaxpr.eqns:
-        yield eqn
-        for v in eqn.params.values():
-            for sub in v if isinstance(v, (tuple, list)) else (v,):
-                inner = getattr(sub, "jaxpr", sub)
-                if hasattr(inner, "eqns"):
-                    yield from _eqns(inner)
-
-
 @pytest.mark.slow
 def test_output_shapes(net):
     model, params = net
@@ -164,13 +154,27 @@ def test_fused_first_layer_pool_matches_autodiff(width):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4)
 
 
+def _eqns_run(jaxpr, times: int = 1):
+    """(eqn, how many times it runs) for every equation of a jaxpr and its sub-jaxprs (a scan's body: its length)."""
+    for eqn in jaxpr.eqns:
+        yield eqn, times
+        inner_times = times * eqn.params.get("length", 1) if eqn.primitive.name == "scan" else times
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    yield from _eqns_run(inner, inner_times)
+
+
 def hidden_matmul_rows(fn, *args, features: int = 128):
-    """Rows of every (rows, H) @ (H, 3H) matmul in fn's jaxpr: the GRU's hidden steps."""
+    """Rows of every (rows, H) @ (H, 3H) matmul fn runs, once per run (a scanned step once per level): the GRU's
+    hidden steps."""
     jaxpr = jax.make_jaxpr(fn)(*args).jaxpr
     return [
         e.invars[0].aval.shape[0]
-        for e in _eqns(jaxpr)
+        for e, times in _eqns_run(jaxpr)
         if e.primitive.name == "dot_general" and e.invars[1].aval.shape == (features, 3 * features)
+        for _ in range(times)
     ]
 
 
@@ -257,6 +261,28 @@ def test_gru_hand_written_gradient_matches_autodiff(shared, groups):
     got, want = jax.jit(lambda *a: [jax.grad(loss(f), argnums=(0, 1, 2))(*a) for f in fns])(w_h, b_h, proj)
     for g, w in zip(got, want):
         np.testing.assert_allclose(g, w, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.slow
+def test_scanned_identity_levels_equal_the_unrolled_recurrence():
+    from train.mission_gru import MIN_SCANNED_RUN, _segments, forest_gru_recurrence
+
+    forest = prefix_forest(jaxgrid.MISSION_TOKENS, 2)
+    scanned = [(s.start, s.stop) for s in _segments(forest, MIN_SCANNED_RUN) if s.scanned]
+    assert scanned and all(s.stop - s.start >= MIN_SCANNED_RUN for s in _segments(forest, MIN_SCANNED_RUN) if s.scanned)
+    assert not any(s.scanned for s in _segments(forest, 10**6))  # the reference: every level unrolled
+    k = jax.random.split(jax.random.key(5), 4)
+    w_h, b_h = jax.random.normal(k[0], (8, 24)) * 0.3, jax.random.normal(k[1], (24,)) * 0.3
+    proj = jax.random.normal(k[2], (2, forest.offsets[-1], 24))
+    w = jax.random.normal(k[3], forest.leaf.shape + (8,))
+    fns = [forest_gru_recurrence(forest, run) for run in (MIN_SCANNED_RUN, 10**6)]
+    loss = lambda f: lambda *a: (jnp.tanh(f(*a)) * w).sum()  # noqa: E731
+    (got, d_got), (want, d_want) = jax.jit(
+        lambda *a: [(f(*a), jax.grad(loss(f), argnums=(0, 1, 2))(*a)) for f in fns]
+    )(w_h, b_h, proj)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    for g, r in zip(d_got, d_want):
+        np.testing.assert_allclose(g, r, atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.slow

@@ -194,61 +194,134 @@ def _rows_matmul(x, w):
     return (x.reshape(g * n, k) @ w).reshape(g, n, w.shape[-1])
 
 
-def _forest_gru_forward(forest: PrefixForest, w_h, b_h, projected):
+# Runs of at least this many consecutive levels whose parents are the identity (every sequence already its own
+# node: the mission table's last 15 levels, where only padding is left) run as one `lax.scan` instead of unrolled.
+# Their steps have one shape, so one compiled body serves them all; unrolled, they were half the levels every
+# trainer program compiles (docs/PERFORMANCE.md, "Network kernels").
+MIN_SCANNED_RUN = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class _Segment:
+    """Levels `start .. stop - 1` of a forest: one unrolled level, or a scanned run of identity levels of one size."""
+
+    start: int
+    stop: int
+    scanned: bool
+
+
+def _segments(forest: PrefixForest, min_scanned_run: int) -> tuple[_Segment, ...]:
+    segments, t, levels = [], 0, len(forest.parents)
+    while t < levels:
+        stop = t
+        while t > 0 and stop < levels and forest.parents[stop] is None:
+            stop += 1
+        if stop - t >= min_scanned_run:
+            segments.append(_Segment(t, stop, True))
+            t = stop
+        else:
+            segments.append(_Segment(t, t + 1, False))
+            t += 1
+    return tuple(segments)
+
+
+def _by_level(a, seg: _Segment, offsets):
+    """(G, N, C) node array -> (T, G, n, C) of a scanned segment's T levels of n nodes each."""
+    g, t = a.shape[0], seg.stop - seg.start
+    part = a[:, offsets[seg.start] : offsets[seg.stop]]
+    return part.reshape(g, t, -1, a.shape[-1]).swapaxes(0, 1)
+
+
+def _by_node(a):
+    """(T, G, n, C) -> (G, T n, C): `_by_level`'s inverse."""
+    t, g, n, c = a.shape
+    return a.swapaxes(0, 1).reshape(g, t * n, c)
+
+
+def _level_forward(x, hp, w_h, b_h):
+    """One GRU step on a level: inputs x (G, n, 3H) and parent states hp (G, n, H) -> (states, residuals)."""
+    h_dim = w_h.shape[0]
+    hh = _rows_matmul(hp, w_h) + b_h
+    r = jax.nn.sigmoid(x[..., :h_dim] + hh[..., :h_dim])
+    z = jax.nn.sigmoid(x[..., h_dim : 2 * h_dim] + hh[..., h_dim : 2 * h_dim])
+    hn = hh[..., 2 * h_dim :]
+    n = jnp.tanh(x[..., 2 * h_dim :] + r * hn)
+    return (1.0 - z) * n + z * hp, (hp, r, z, n, hn)
+
+
+def _level_backward(dh, residuals, w_h):
+    """dh (G, n, H) on a level's states -> (d_hh, d_projected, d_parent_states) of that level."""
+    hp, r, z, n, hn = residuals
+    da_n = dh * (1.0 - z) * (1.0 - n * n)
+    da_z = dh * (hp - n) * z * (1.0 - z)
+    da_r = da_n * hn * r * (1.0 - r)
+    d_hh = jnp.concatenate([da_r, da_z, da_n * r], axis=-1)
+    d_proj = jnp.concatenate([da_r, da_z, da_n], axis=-1)
+    return d_hh, d_proj, dh * z + _rows_matmul(d_hh, w_h.T)
+
+
+def _forest_gru_forward(forest: PrefixForest, w_h, b_h, projected, min_scanned_run: int = MIN_SCANNED_RUN):
     """PyTorch's GRU over the forest: projected (G, N, 3H) = x W_i + b_i per node ->
     (final states per slot (G, S, H), residuals)."""
-    h_dim = w_h.shape[0]
     h = None  # the root's state is zero
     saved = []
-    for t, parent in enumerate(forest.parents):
-        x = projected[:, forest.offsets[t] : forest.offsets[t + 1]]
-        hp = jnp.zeros(x.shape[:2] + (h_dim,), x.dtype) if h is None else _parent_states(h, parent)
-        hh = _rows_matmul(hp, w_h) + b_h
-        r = jax.nn.sigmoid(x[..., :h_dim] + hh[..., :h_dim])
-        z = jax.nn.sigmoid(x[..., h_dim : 2 * h_dim] + hh[..., h_dim : 2 * h_dim])
-        hn = hh[..., 2 * h_dim :]
-        n = jnp.tanh(x[..., 2 * h_dim :] + r * hn)
-        h = (1.0 - z) * n + z * hp
-        saved.append((hp, r, z, n, hn))
+    for seg in _segments(forest, min_scanned_run):
+        if seg.scanned:
+            h, res = jax.lax.scan(lambda h, x: _level_forward(x, h, w_h, b_h), h, _by_level(projected, seg, forest.offsets))
+            saved.append(tuple(_by_node(a) for a in res))
+            continue
+        x = projected[:, forest.offsets[seg.start] : forest.offsets[seg.stop]]
+        hp = jnp.zeros(x.shape[:2] + w_h.shape[:1], x.dtype) if h is None else _parent_states(h, forest.parents[seg.start])
+        h, res = _level_forward(x, hp, w_h, b_h)
+        saved.append(res)
     residuals = tuple(jnp.concatenate(parts, axis=1) for parts in zip(*saved))  # each (G, N, .)
     return _parent_states(h, forest.leaf), residuals
 
 
 @functools.lru_cache(maxsize=None)
-def forest_gru_recurrence(forest: PrefixForest):
+def forest_gru_recurrence(forest: PrefixForest, min_scanned_run: int = MIN_SCANNED_RUN):
     """f(w_h, b_h, projected (G, N, 3H)) -> final states per slot (G, S, H), with a hand-written backward.
 
     The backward (cuDNN style) walks the levels in reverse, only propagating dh (summed into
     each parent over its children, as a matmul with `child_sum`, not a scatter) and keeping
     the gate gradients; the weight gradient is then one (H, G N) @ (G N, 3H) matmul instead of
     one small accumulation per level. The python loops unroll, so the small per-level steps fuse
-    (faster than a scan on XLA:CPU: docs/PERFORMANCE.md, "Network kernels")."""
+    (faster than a scan on XLA:CPU: docs/PERFORMANCE.md, "Network kernels"), except runs of
+    identity levels (`MIN_SCANNED_RUN`), which scan."""
+    segments = _segments(forest, min_scanned_run)
 
     @jax.custom_vjp
     def f(w_h, b_h, projected):
-        return _forest_gru_forward(forest, w_h, b_h, projected)[0]
+        return _forest_gru_forward(forest, w_h, b_h, projected, min_scanned_run)[0]
 
     def fwd(w_h, b_h, projected):
-        out, residuals = _forest_gru_forward(forest, w_h, b_h, projected)
+        out, residuals = _forest_gru_forward(forest, w_h, b_h, projected, min_scanned_run)
         return out, (w_h, residuals)
 
     def bwd(saved, d_out):
-        w_h, (hp_all, r_all, z_all, n_all, hn_all) = saved
+        w_h, residuals = saved
         dh = jnp.einsum("gns,gsh->gnh", forest.leaf_sum, d_out)
         d_hh_parts, d_proj_parts = [], []
-        for t in reversed(range(len(forest.parents))):
+        for seg in reversed(segments):
+            if seg.scanned:  # identity parents: each level's d_parent is the level below's dh
+                def step(dh, res):
+                    d_hh, d_proj, d_hp = _level_backward(dh, res, w_h)
+                    return d_hp, (d_hh, d_proj)
+
+                by_level = tuple(_by_level(a, seg, forest.offsets) for a in residuals)
+                dh, (d_hh, d_proj) = jax.lax.scan(step, dh, by_level, reverse=True)
+                d_hh_parts.append(_by_node(d_hh))
+                d_proj_parts.append(_by_node(d_proj))
+                continue
+            t = seg.start
             sl = slice(forest.offsets[t], forest.offsets[t + 1])
-            hp, r, z, n, hn = hp_all[:, sl], r_all[:, sl], z_all[:, sl], n_all[:, sl], hn_all[:, sl]
-            da_n = dh * (1.0 - z) * (1.0 - n * n)
-            da_z = dh * (hp - n) * z * (1.0 - z)
-            da_r = da_n * hn * r * (1.0 - r)
-            d_hh = jnp.concatenate([da_r, da_z, da_n * r], axis=-1)
+            d_hh, d_proj, d_hp = _level_backward(dh, tuple(a[:, sl] for a in residuals), w_h)
             d_hh_parts.append(d_hh)
-            d_proj_parts.append(jnp.concatenate([da_r, da_z, da_n], axis=-1))
+            d_proj_parts.append(d_proj)
             if t > 0:
-                d_hp = dh * z + _rows_matmul(d_hh, w_h.T)
                 dh = d_hp if forest.child_sum[t] is None else jnp.einsum("gpc,gch->gph", forest.child_sum[t], d_hp)
         d_hh_all = jnp.concatenate(d_hh_parts[::-1], axis=1)
+        hp_all = residuals[0]
         h_dim = hp_all.shape[-1]
         d_w_h = hp_all.reshape(-1, h_dim).T @ d_hh_all.reshape(-1, 3 * h_dim)
         return d_w_h, d_hh_all.sum(axis=(0, 1)), jnp.concatenate(d_proj_parts[::-1], axis=1)
