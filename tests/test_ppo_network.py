@@ -339,3 +339,10 @@ def test_mission_table_in_groups_equals_the_whole(net, whole_table, groups):
     np.testing.assert_allclose(tg, t1, atol=1e-6)
     for a, b in zip(jax.tree.leaves(gg), jax.tree.leaves(g1)):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_gru_scan_benchmark_names_a_bad_width_list(capsys):
+    from benchmarks import gru_scan
+
+    assert gru_scan.main(["--widths", "8,wide"]) == 2
+    assert "--widths takes integers" in capsys.readouterr().err
