@@ -27,7 +27,6 @@ jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE
 jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))  # read, never write (see above)
 
 
-
 # Every XLA:CPU executable a process keeps holds memory mappings of its own (about 5,000 for test_ppo_train.py's
 # programs), and Linux refuses a process more than vm.max_map_count of them (65,530 by default); past that, XLA's
 # next compile dies in a segfault. One process running the whole suite got there at 86% (2026-12-20; a CI run crashed

@@ -22,8 +22,9 @@ from train.explorer import FRAME_STACK_WINDOW, explorer_policy
 from train.network import ActorCritic, NetworkConfig, init_params
 from train.oracle import oracle_action
 
-POLICIES = ("model", "oracle", "explorer", "explorer-all", "random")
-EXPERTS = ("oracle", "explorer", "explorer-all")  # executors that need no checkpoint
+EXPLORERS = ("explorer", "explorer-all")  # train/explorer.py on the frame stack's views / on every view
+EXPERTS = ("oracle", *EXPLORERS)  # executors that need no checkpoint
+POLICIES = ("model", *EXPERTS, "random")
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,7 @@ def stateful(policy):
 def builtin_policy(name: str, env_params: jaxgrid.EnvParams):
     """The policy of a POLICIES name other than "model": the oracle, the expert on the frame stack's views
     (`explorer`) or on every view since the start (`explorer-all`, train/explorer.py), or random."""
-    if name in EXPERTS[1:]:
+    if name in EXPLORERS:
         return explorer_policy(FRAME_STACK_WINDOW if name == "explorer" else 0, env_params.see_through_walls)
     return {"oracle": oracle_policy, "random": random_policy}[name]
 
