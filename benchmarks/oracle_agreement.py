@@ -49,12 +49,12 @@ def target_in_frames(image: jax.Array, mission_id: jax.Array) -> jax.Array:
 
 
 @functools.lru_cache(maxsize=None)
-def _episodes_fn(policy, env_params: jaxgrid.EnvParams):
+def _episodes_fn(policy, env_params: jaxgrid.EnvParams, frames: int):
     step = jax.vmap(jaxgrid.step, in_axes=(0, 0, 0, None))
 
     @jax.jit
     def run(policy_params, states, obs, key):
-        stacked = jax.vmap(W.stack_first)(obs)
+        stacked = jax.vmap(lambda o: W.stack_first(o, frames))(obs)
         n = states.step_count.shape[0]
 
         def body(carry, _):
@@ -63,8 +63,8 @@ def _episodes_fn(policy, env_params: jaxgrid.EnvParams):
             action = policy(policy_params, state, stacked, k_act)
             label, allowed = jax.vmap(oracle_decision)(state)
             shortest = jnp.take_along_axis(allowed, action[:, None], axis=1)[:, 0]
-            frames = target_in_frames(stacked.image, stacked.mission_id)  # (E, 4)
-            record = dict(oracle=action == label, optimal=shortest, in_view=frames[:, -1], seen=frames.any(-1), active=active)
+            hits = target_in_frames(stacked.image, stacked.mission_id)  # (E, frames)
+            record = dict(oracle=action == label, optimal=shortest, in_view=hits[:, -1], seen=hits.any(-1), active=active)
             state, obs, r, terminated, truncated, _ = step(jax.random.split(k_env, n), state, action, env_params)
             stacked = jax.vmap(W.stack_push)(stacked, obs)
             reward = reward + jnp.where(active, r, 0.0)
@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     env_params = jaxgrid.params_for_task(args.task)
     states, obs = eval_layouts(env_params, eval_keys(args.task, args.episodes))
     reward, records = jax.device_get(
-        _episodes_fn(executor.policy, env_params)(executor.params, states, obs, jax.random.key(0))
+        _episodes_fn(executor.policy, env_params, executor.frames)(executor.params, states, obs, jax.random.key(0))
     )
     rows = agreement_rows(np.asarray(reward), {k: np.asarray(v) for k, v in records.items()}, np.asarray(states.mission_id))
     print(format_rows(rows, f"{meta['checkpoint']} on {args.task}, {args.episodes} eval episodes (greedy): % of "

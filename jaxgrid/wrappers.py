@@ -1,4 +1,4 @@
-"""Auto-reset from a pool of pre-generated layouts, and 4-frame stacking.
+"""Auto-reset from a pool of pre-generated layouts, and frame stacking (4 frames unless told).
 
 Why a pool: a fresh layout costs ~250 us (about 100 env steps), and under `vmap` a
 reset inside `where` would be computed for every env on every step. Instead a pool of
@@ -152,23 +152,30 @@ def vec_auto_reset_step(key: jax.Array, states: EnvState, actions, params: EnvPa
 
 @struct.dataclass
 class StackedObservation:
-    """image (4, 7, 7, 3) uint8 oldest first; direction (4, 4) uint8 one-hot rows, zero rows
-    before the episode start; mission (32,) and mission_id () of the current frame."""
+    """image (F, 7, 7, 3) uint8 oldest first; direction (F, 4) uint8 one-hot rows, zero rows
+    before the episode start; mission (32,) and mission_id () of the current frame. F = N_FRAMES
+    (the paper's 4) unless a longer stack was asked for; `frames` reads it from the shapes."""
 
     image: jax.Array
     direction: jax.Array
     mission: jax.Array
     mission_id: jax.Array
 
+    @property
+    def frames(self) -> int:
+        return self.direction.shape[-2]
+
 
 def _frame_direction(direction: jax.Array) -> jax.Array:
     return jax.nn.one_hot(direction, 4, dtype=jnp.uint8)
 
 
-def stack_first(obs: Observation) -> StackedObservation:
-    """The stack at an episode's first step: three zero frames, then `obs`."""
-    image = jnp.zeros((N_FRAMES,) + obs.image.shape, obs.image.dtype).at[-1].set(obs.image)
-    direction = jnp.zeros((N_FRAMES, 4), jnp.uint8).at[-1].set(_frame_direction(obs.direction))
+def stack_first(obs: Observation, frames: int = N_FRAMES) -> StackedObservation:
+    """The stack at an episode's first step: `frames` - 1 zero frames, then `obs`."""
+    if frames < 1:
+        raise ValueError(f"a frame stack needs at least 1 frame, got {frames}")
+    image = jnp.zeros((frames,) + obs.image.shape, obs.image.dtype).at[-1].set(obs.image)
+    direction = jnp.zeros((frames, 4), jnp.uint8).at[-1].set(_frame_direction(obs.direction))
     return StackedObservation(image=image, direction=direction, mission=obs.mission, mission_id=obs.mission_id)
 
 
@@ -191,9 +198,9 @@ class TrainState:
     obs: StackedObservation
 
 
-def train_reset(key: jax.Array, pool: LayoutPool) -> TrainState:
+def train_reset(key: jax.Array, pool: LayoutPool, frames: int = N_FRAMES) -> TrainState:
     state, obs = reset_from_pool(key, pool)
-    return TrainState(env=state, obs=stack_first(obs))
+    return TrainState(env=state, obs=stack_first(obs, frames))
 
 
 def _train_step_from_row(row, state: TrainState, action, params: EnvParams, pool: LayoutPool):
@@ -213,10 +220,10 @@ def train_step(key: jax.Array, state: TrainState, action, params: EnvParams, poo
     return _train_step_from_row(_random_rows(key, pool), state, action, params, pool)
 
 
-def vec_train_reset(key: jax.Array, pool: LayoutPool, num_envs: int) -> TrainState:
+def vec_train_reset(key: jax.Array, pool: LayoutPool, num_envs: int, frames: int = N_FRAMES) -> TrainState:
     """`num_envs` training envs started from random pool rows."""
     states, obs = _pool_row(pool, _random_rows(key, pool, (num_envs,)))
-    return TrainState(env=states, obs=jax.vmap(stack_first)(obs))
+    return TrainState(env=states, obs=jax.vmap(lambda o: stack_first(o, frames))(obs))
 
 
 def vec_train_step(key: jax.Array, states: TrainState, actions, params: EnvParams, pool: LayoutPool):

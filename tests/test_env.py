@@ -188,6 +188,12 @@ def test_frame_stack_zero_fills_and_shifts(pool):
     assert not pushed.image[:2].any() and (pushed.image[2] == obs.image).all()
     restarted = W.stack_push(pushed, obs, restart=True)
     assert (restarted.image == stacked.image).all() and (restarted.direction == stacked.direction).all()
+    long = W.stack_first(obs, frames=8)
+    chex.assert_shape([long.image, long.direction], [(8, 7, 7, 3), (8, 4)])
+    assert long.frames == 8 and stacked.frames == 4
+    assert not long.image[:7].any() and (W.stack_push(long, obs).image[6:] == obs.image).all()
+    with pytest.raises(ValueError, match="at least 1 frame"):
+        W.stack_first(obs, frames=0)
 
 
 @pytest.mark.slow

@@ -175,15 +175,17 @@ def test_a_stateful_executor_keeps_its_memory_across_subtasks():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("reset_stack", [False, True])
-def test_frame_stack_carries_over_between_subtasks_unless_reset(reset_stack):
+@pytest.mark.parametrize("reset_stack, frames", [(False, 4), (True, 4), (True, 8)])
+def test_frame_stack_carries_over_between_subtasks_unless_reset(reset_stack, frames):
     layouts = batch([two_rooms_loose_key()] * E)
     table = jnp.full((E, PARAMS.max_steps), STACK_PROBE, jnp.int32)
     planner = ScriptedPlanner("1. pick up red key\n2. toggle red door\n3. go to goal")
-    logs, _ = run_hierarchical(Executor("probe", scripted_policy, table), planner, verify, PARAMS, layouts,
+    logs, _ = run_hierarchical(Executor("probe", scripted_policy, table, frames), planner, verify, PARAMS, layouts,
                                jax.random.key(0), LoopConfig(max_replans=0, reset_stack=reset_stack))  # fmt: skip
-    # the episode's first stack holds 3 zero frames: 3 turns, then `done`; a reset stack starts over at every subtask
-    expected = [LEFT] * 3 + [DONE] * 3 if not reset_stack else ([LEFT] * 3 + [DONE]) * 3
+    # the episode's first stack holds frames - 1 zero frames: that many turns, then `done`; a reset stack starts over
+    # at every subtask (and keeps the executor's length)
+    wait = frames - 1
+    expected = [LEFT] * wait + [DONE] * 3 if not reset_stack else ([LEFT] * wait + [DONE]) * 3
     assert all(log.actions == expected for log in logs)
 
 
@@ -287,6 +289,10 @@ def test_end_to_end_mode_is_the_training_semantics_of_evaluate():
     np.testing.assert_allclose([log.reward for log in logs], reference["reward"])
     assert all(not log.plans and log.subtasks[0].subtask == "go to goal" for log in logs)
     assert all(log.attribution in (EXECUTOR, TIMEOUT_FAIL) for log in logs if not log.success)
+    probe = jnp.full((E, PARAMS.max_steps), STACK_PROBE, jnp.int32)  # `done` (the episode's end) once the stack is full
+    for frames in (4, 8):
+        played = ev.run_episodes(scripted_policy, probe, PARAMS, layouts, jax.random.key(0), frames)
+        assert played["length"].tolist() == [frames] * E
 
 
 # --- the benchmark script -----------------------------------------------------------------------

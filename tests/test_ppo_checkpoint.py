@@ -194,3 +194,20 @@ def test_a_checkpoint_saved_on_two_devices_loads_on_one(tmp_path):
     assert_same_tree(ckpt.load(tmp_path).params, params)  # structure from the checkpoint's metadata
     like = jax.eval_shape(lambda: params)
     assert_same_tree(ckpt.load(tmp_path, params_like=like).params, params)
+
+
+def test_init_from_a_shorter_frame_stack_widens_it_and_nothing_else(tmp_path, state):
+    from train.network import widen_frames
+    from train.update_loop import _init_params_from
+
+    params, _ = state
+    save(tmp_path / "run" / "ckpt", state)
+    _, widened = _init_params_from(tmp_path / "run", NetworkConfig(frames=8))
+    assert_same_tree(widened, widen_frames(params, 4, 8))
+    assert widened["image"]["Conv2x2_0"]["kernel"].shape[2] == 8 * 3
+    _, same = _init_params_from(tmp_path / "run", NetworkConfig())
+    assert_same_tree(same, params)
+    with pytest.raises(ckpt.CheckpointError, match="can only be widened"):
+        _init_params_from(tmp_path / "run", NetworkConfig(frames=2))
+    with pytest.raises(ckpt.CheckpointError, match="differs from this run's$"):
+        _init_params_from(tmp_path / "run", NetworkConfig(frames=8, hidden=(32, 32)))

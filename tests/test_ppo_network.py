@@ -13,7 +13,7 @@ import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.build import build_state
 from train.mission_gru import MissionGRU, chain_tree, prefix_forest, prefix_tree
-from train.network import ActorCritic, dummy_obs, init_params, param_count
+from train.network import ActorCritic, NetworkConfig, dummy_obs, init_params, param_count, widen_frames
 
 
 @pytest.fixture(scope="module")
@@ -346,3 +346,35 @@ def test_gru_scan_benchmark_names_a_bad_width_list(capsys):
 
     assert gru_scan.main(["--widths", "8,wide"]) == 2
     assert "--widths takes integers" in capsys.readouterr().err
+
+
+def older_frames(obs: W.StackedObservation, extra: int, key) -> W.StackedObservation:
+    """`obs` with `extra` random, non-zero older frames in front of its own."""
+    k_img, k_dir = jax.random.split(key)
+    b = obs.image.shape[0]
+    image = jax.random.randint(k_img, (b, extra, 7, 7, 3), 0, 11).astype(jnp.uint8)
+    direction = jax.nn.one_hot(jax.random.randint(k_dir, (b, extra), 0, 4), 4, dtype=jnp.uint8)
+    return obs.replace(image=jnp.concatenate([image, obs.image], 1), direction=jnp.concatenate([direction, obs.direction], 1))
+
+
+def test_a_widened_frame_stack_acts_as_the_shorter_one_and_can_learn_from_the_older_frames(net, obs6):
+    model, params = net
+    wide_model, fresh = init_params(jax.random.key(0), NetworkConfig(frames=8))
+    wide = widen_frames(params, 4, 8)
+    chex.assert_trees_all_equal_shapes(wide, fresh)
+    obs8 = older_frames(obs6, 4, jax.random.key(3))
+    assert obs8.frames == 8 and obs6.frames == 4
+    pi, value = model.apply({"params": params}, obs6)
+    pi8, value8 = jax.jit(lambda p, o: wide_model.apply({"params": p}, o))(wide, obs8)
+    np.testing.assert_allclose(pi8.logits, pi.logits, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(value8, value, rtol=1e-5, atol=1e-5)
+    # the added weights start at zero but get a gradient: training can learn to use the older frames
+    grads = jax.grad(lambda p: wide_model.apply({"params": p}, obs8)[1].sum())(wide)
+    assert np.abs(grads["image"]["Conv2x2_0"]["kernel"][:, :, : 4 * 3]).max() > 1e-4
+    assert np.abs(grads["direction"]["kernel"][: 4 * 4]).max() > 1e-4
+    with pytest.raises(ValueError, match="can only widen"):
+        widen_frames(wide, 8, 4)
+    with pytest.raises(ValueError, match="not those of a 3-frame network"):
+        widen_frames(params, 3, 8)
+    with pytest.raises(ValueError, match="frames must be at least 1"):
+        NetworkConfig(frames=0)

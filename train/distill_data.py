@@ -133,7 +133,7 @@ def _rollout_fn(network: NetworkConfig, step_params: jaxgrid.EnvParams, learner_
     @jax.jit
     def run(teacher_params, learner_params, states, obs):
         k, b = states.step_count.shape
-        stacked = jax.vmap(jax.vmap(W.stack_first))(obs)
+        stacked = jax.vmap(jax.vmap(lambda o: W.stack_first(o, network.frames)))(obs)
         t_tables = jax.vmap(functools.partial(mission_table, model))(teacher_params)
         l_table = mission_table(model, learner_params) if learner_acts else None
 

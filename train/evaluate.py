@@ -58,13 +58,13 @@ def eval_layouts(env_params: jaxgrid.EnvParams, keys: jax.Array):
 
 
 @functools.lru_cache(maxsize=None)
-def _episodes_fn(policy, env_params: jaxgrid.EnvParams):
+def _episodes_fn(policy, env_params: jaxgrid.EnvParams, frames: int):
     step = jax.vmap(jaxgrid.step, in_axes=(0, 0, 0, None))
     init_carry, act = stateful(policy)
 
     @jax.jit
     def run(policy_params, states, obs, key):
-        stacked = jax.vmap(W.stack_first)(obs)
+        stacked = jax.vmap(lambda o: W.stack_first(o, frames))(obs)
         n = states.step_count.shape[0]
 
         def cond(c):
@@ -89,13 +89,14 @@ def _episodes_fn(policy, env_params: jaxgrid.EnvParams):
     return run
 
 
-def run_episodes(policy, policy_params, env_params: jaxgrid.EnvParams, layouts, key: jax.Array) -> dict:
+def run_episodes(policy, policy_params, env_params: jaxgrid.EnvParams, layouts, key: jax.Array,
+                 frames: int = W.N_FRAMES) -> dict:  # fmt: skip
     """Play each layout's episode to its end (or max_steps) with `policy` (a hashable function
     (policy_params, states, stacked obs, key) -> actions, or a stateful pair (init(states) -> carry,
-    act(policy_params, states, stacked obs, key, carry) -> (actions, carry))). Returns (E,) NumPy arrays: reward,
-    length, mission_id. Compiled once per (policy, env params)."""
+    act(policy_params, states, stacked obs, key, carry) -> (actions, carry))) on a stack of `frames`.
+    Returns (E,) NumPy arrays: reward, length, mission_id. Compiled once per (policy, env params, frames)."""
     states, obs = layouts
-    return jax.device_get(_episodes_fn(policy, env_params)(policy_params, states, obs, key))
+    return jax.device_get(_episodes_fn(policy, env_params, frames)(policy_params, states, obs, key))
 
 
 # --- statistics ----------------------------------------------------------------------
@@ -159,7 +160,7 @@ def evaluate(
         executor, source = Executor(policy, builtin_policy(policy, env_params)), {}
     layouts = eval_layouts(env_params, eval_keys(task, episodes, seed))
     meta = dict(policy=policy, task=task, episodes=episodes, eval_seed=seed, **source)
-    result = run_episodes(executor.policy, executor.params, env_params, layouts, jax.random.key(seed))
+    result = run_episodes(executor.policy, executor.params, env_params, layouts, jax.random.key(seed), executor.frames)
     return dict(meta, rows=summarize(result), raw={k: np.asarray(v).tolist() for k, v in result.items()})
 
 

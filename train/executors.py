@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 import jaxgrid
+from jaxgrid.wrappers import N_FRAMES
 from train import checkpoint as ckpt
 from train.explorer import FRAME_STACK_WINDOW, explorer_policy
 from train.network import ActorCritic, NetworkConfig, init_params
@@ -35,6 +36,7 @@ class Executor:
     name: str
     policy: Callable
     params: object = None
+    frames: int = N_FRAMES  # the frame stack the policy reads (a network's `NetworkConfig.frames`)
 
 
 # --- policies: (policy_params, env states (E,), stacked obs (E,), key) -> actions (E,) ----
@@ -110,7 +112,7 @@ def load_executor(name: str, path) -> tuple[Executor, dict]:
     table = jax.jit(lambda p: model.apply({"params": p}, method=ActorCritic.mission_table))(params)
     meta = dict(checkpoint=str(restored.path), trained_env_steps=restored.meta.get("env_steps"),
                 trained_task=restored.config.get("ppo", {}).get("task"))  # fmt: skip
-    return Executor(name, model_policy(model.config), (params, table)), meta
+    return Executor(name, model_policy(model.config), (params, table), model.config.frames), meta
 
 
 def make_executor(name: str, path: str | None) -> tuple[Executor | None, dict | str]:

@@ -107,12 +107,12 @@ def select_rows(mask, new, old):
 
 
 def init_rollout(states: jaxgrid.EnvState, obs: jaxgrid.Observation, max_steps: int, plan_width: int = PLAN_WIDTH,
-                 policy_carry=()) -> Rollout:  # fmt: skip
-    """The batch before its first plan: every env waits for one (status PLAN_OUT)."""
+                 policy_carry=(), frames: int = W.N_FRAMES) -> Rollout:  # fmt: skip
+    """The batch before its first plan: every env waits for one (status PLAN_OUT); `frames`: the executor's stack."""
     n = states.step_count.shape[0]
     return Rollout(
         env=states,
-        obs=jax.vmap(W.stack_first)(obs),
+        obs=jax.vmap(lambda o: W.stack_first(o, frames))(obs),
         plan=jnp.zeros((n, plan_width), jnp.int32),
         plan_len=jnp.zeros(n, jnp.int32),
         k=jnp.zeros(n, jnp.int32),
@@ -136,7 +136,7 @@ def _assign_fn(env_params: jaxgrid.EnvParams, reset_stack: bool):
         env, obs = set_mission(ro.env, plan[:, 0], env_params)
         stacked = ro.obs.replace(mission=obs.mission, mission_id=obs.mission_id)
         if reset_stack:
-            stacked = jax.vmap(W.stack_first)(obs)
+            stacked = jax.vmap(lambda o: W.stack_first(o, ro.obs.frames))(obs)
         fresh = mask & (plan_len > 0)
         new = ro.replace(
             env=select_rows(fresh, env, ro.env),
@@ -365,7 +365,8 @@ def run_hierarchical(
     end_to_end = planner is None
     max_replans = 0 if end_to_end else config.max_replans
     missions = np.asarray(jax.device_get(states.mission_id))
-    ro = init_rollout(states, obs, params.max_steps, config.plan_width, stateful(executor.policy)[0](states))
+    ro = init_rollout(states, obs, params.max_steps, config.plan_width, stateful(executor.policy)[0](states),
+                      executor.frames)  # fmt: skip
     assign = _assign_fn(params, config.reset_stack)
     segment = _segment_fn(executor.policy, params, config.reset_stack)
     compiled = None

@@ -234,7 +234,8 @@ def load_experts(paths: dict[str, str]) -> Teachers:
 
 def moe_executor(name: str, gate_config: GateConfig, gate_params, experts: Teachers) -> Executor:
     tables = jax.jit(jax.vmap(functools.partial(mission_table, ActorCritic(experts.network))))(experts.params)
-    return Executor(name, moe_policy(gate_config, experts.network), (gate_params, experts.params, tables))
+    return Executor(name, moe_policy(gate_config, experts.network), (gate_params, experts.params, tables),
+                    experts.network.frames)  # fmt: skip
 
 
 def load_moe_executor(name: str, restored: ckpt.Checkpoint) -> tuple[Executor, dict]:

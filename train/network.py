@@ -3,6 +3,8 @@
     image (B, 4, 7, 7, 3) uint8 --/255--> (B, 7, 7, 12) -> conv 2x2 16 -> relu -> maxpool 2
                                           -> conv 2x2 32 -> relu -> conv 2x2 64 -> relu -> (B, 64)
     direction (B, 4, 4) one-hot  --------> flatten (B, 16) -> linear 16 (no activation)
+    (4 = `NetworkConfig.frames`, the paper's frame stack; a longer stack widens only the first conv
+    and the direction layer's inputs, and `widen_frames` starts one from a shorter stack's parameters)
     mission_id (B,) -> row of the mission table (55, 128): embedding 32x32 + GRU 128 over the
                        32 tokens of every mission string, final hidden state
     concat [direction 16, image 64, mission 128] = 208 -> actor [64, 64] tanh -> 7 logits
@@ -35,7 +37,8 @@ import numpy as np
 
 from jaxgrid import MISSION_TOKENS, NUM_ACTIONS, NUM_MISSIONS
 from jaxgrid.missions import VOCAB_SIZE
-from jaxgrid.wrappers import StackedObservation
+from jaxgrid.wrappers import N_FRAMES, StackedObservation
+from train.cli import config_field
 from train.conv2x2 import Conv2x2
 from train.mission_gru import MissionGRU, prefix_forest
 
@@ -46,13 +49,19 @@ ALL_MISSIONS = np.arange(NUM_MISSIONS, dtype=np.int32)
 class NetworkConfig:
     """Layer sizes; stored with every checkpoint so a model can be rebuilt from it alone."""
 
-    conv_features: tuple[int, int, int] = (16, 32, 64)
-    direction_features: int = 16
-    vocab_size: int = VOCAB_SIZE
-    embed_dim: int = 32
-    gru_features: int = 128
-    hidden: tuple[int, ...] = (64, 64)
-    num_actions: int = NUM_ACTIONS
+    conv_features: tuple[int, int, int] = config_field((16, 32, 64), "channels of the three 2x2 convolutions")
+    direction_features: int = config_field(16, "width of the direction layer (over the stack's one-hot directions)")
+    vocab_size: int = config_field(VOCAB_SIZE, "mission vocabulary size (the env's; not a choice)")
+    embed_dim: int = config_field(32, "mission token embedding width")
+    gru_features: int = config_field(128, "mission GRU width")
+    hidden: tuple[int, ...] = config_field((64, 64), "hidden layer widths of the actor and of the critic")
+    num_actions: int = config_field(NUM_ACTIONS, "actions (the env's; not a choice)")
+    frames: int = config_field(N_FRAMES, "frames in the stack the executor sees, its memory (the paper: 4); "
+                               "--init-from a shorter stack widens it (`widen_frames`)")
+
+    def __post_init__(self):
+        if self.frames < 1:
+            raise ValueError(f"frames must be at least 1, got {self.frames}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -215,11 +224,11 @@ class ActorCritic(nn.Module):
         return self._heads(self.critic(), obs, table)[:, 0]
 
 
-def dummy_obs(batch: int = 1) -> StackedObservation:
+def dummy_obs(batch: int = 1, frames: int = N_FRAMES) -> StackedObservation:
     """Zeros of the right shapes and dtypes, for `init` and shape tests."""
     return StackedObservation(
-        image=jnp.zeros((batch, 4, 7, 7, 3), jnp.uint8),
-        direction=jnp.zeros((batch, 4, 4), jnp.uint8),
+        image=jnp.zeros((batch, frames, 7, 7, 3), jnp.uint8),
+        direction=jnp.zeros((batch, frames, 4), jnp.uint8),
         mission=jnp.zeros((batch, 32), jnp.int32),
         mission_id=jnp.zeros((batch,), jnp.int32),
     )
@@ -228,13 +237,31 @@ def dummy_obs(batch: int = 1) -> StackedObservation:
 @functools.lru_cache(maxsize=None)
 def _jitted_init(config: NetworkConfig):
     model = ActorCritic(config)
-    return model, jax.jit(lambda key: model.init(key, dummy_obs(1))["params"])
+    return model, jax.jit(lambda key: model.init(key, dummy_obs(1, config.frames))["params"])
 
 
 def init_params(key: jax.Array, config: NetworkConfig = NetworkConfig()):
     """(model, params): fresh parameters (jitted and cached per config: eager init compiles op by op)."""
     model, init = _jitted_init(config)
     return model, init(key)
+
+
+def widen_frames(params, from_frames: int, to_frames: int):
+    """Parameters for a `to_frames` stack that act exactly as `params` (a `from_frames` network) do:
+    the added, older frames get zero weights in the first convolution and the direction layer, so
+    the wider network starts as the trained one and training can learn to use the longer memory."""
+    if not 1 <= from_frames <= to_frames:
+        raise ValueError(f"can only widen a frame stack (from {from_frames} to {to_frames} frames)")
+    conv = params["image"]["Conv2x2_0"]["kernel"]  # (2, 2, frames * 3, out), oldest frame first
+    direction = params["direction"]["kernel"]  # (frames * 4, out), oldest frame first
+    channels, rows = conv.shape[2] // from_frames, direction.shape[0] // from_frames
+    if conv.shape[2] != channels * from_frames or direction.shape[0] != rows * from_frames:
+        raise ValueError(f"these parameters are not those of a {from_frames}-frame network")
+    added = to_frames - from_frames
+    conv = jnp.concatenate([jnp.zeros(conv.shape[:2] + (added * channels, conv.shape[3]), conv.dtype), conv], axis=2)
+    direction = jnp.concatenate([jnp.zeros((added * rows, direction.shape[1]), direction.dtype), direction])
+    image = dict(params["image"], Conv2x2_0=dict(params["image"]["Conv2x2_0"], kernel=conv))
+    return dict(params, image=image, direction=dict(params["direction"], kernel=direction))
 
 
 def param_count(params) -> int:

@@ -330,7 +330,8 @@ class PPOFunctions:
         env_keys = jax.random.split(k_env, cfg.num_envs)
         if self.mesh is not None:  # next to the pool (with several processes, a jit cannot mix local and global arrays)
             env_keys = distributed.put(env_keys, NamedSharding(self.mesh, P()))
-        env = self.jitted("train_reset", jax.vmap(W.train_reset, in_axes=(0, None)))(env_keys, pool)
+        reset = jax.vmap(functools.partial(W.train_reset, frames=cfg.network.frames), in_axes=(0, None))
+        env = self.jitted("train_reset", reset)(env_keys, pool)
         n = cfg.num_envs
         return Runner(
             params=params, opt_state=opt_state, env=env, pool=pool, key=k_run,

@@ -26,7 +26,7 @@ import numpy as np
 
 from train import checkpoint as ckpt
 from train import cli, distributed
-from train.network import NetworkConfig
+from train.network import NetworkConfig, init_params, widen_frames
 from train.ppo_config import HYPER_FIELDS, PPOConfig, read_hparams
 from train.ppo_update import PPOFunctions, Runner, make_mesh, runner_state, with_runner_state
 from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
@@ -114,6 +114,26 @@ def _resume(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, log) -> tuple[
     return runner, start_update, wall0
 
 
+def _init_params_from(path, network: NetworkConfig):
+    """(checkpoint, parameters) of `--init-from`: its network must be this run's, or this run's with a
+    shorter frame stack (widened with zero weights on the added frames: it starts acting as it did)."""
+    peek = ckpt.load(path)
+    try:
+        source_network = NetworkConfig.from_dict(peek.config["network"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ckpt.CheckpointError(f"--init-from {peek.path}: unreadable network config ({e})") from None
+    shorter_stack = source_network.frames < network.frames
+    if dataclasses.replace(source_network, frames=network.frames) != network or source_network.frames > network.frames:
+        raise ckpt.CheckpointError(f"--init-from {peek.path}: its network config differs from this run's"
+                                   + (f" (frames {source_network.frames}, this run {network.frames}: a stack can "
+                                      "only be widened)" if source_network.frames > network.frames else ""))
+    like = jax.eval_shape(lambda k: init_params(k, source_network)[1], jax.random.key(0))
+    source = ckpt.load(peek.path, params_like=like)
+    if not shorter_stack:
+        return source, source.params
+    return source, widen_frames(source.params, source_network.frames, network.frames)
+
+
 def _start(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, resume: bool, init_from, log):
     """-> (runner, first update, wall seconds before this call): restored, fine-tuned or fresh."""
     key = jax.random.key(cfg.seed)
@@ -122,10 +142,7 @@ def _start(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, resume: bool, i
     folder.start_fresh(csv_names=("curve.csv",))
     params = None
     if init_from is not None:
-        source = ckpt.load(init_from, params_like=fns.abstract_state()[0])
-        if NetworkConfig.from_dict(source.config["network"]) != cfg.network:
-            raise ckpt.CheckpointError(f"--init-from {source.path}: its network config differs from this run's")
-        params = source.params
+        source, params = _init_params_from(init_from, cfg.network)
         log(f"[{cfg.task}] initialised from {source.path} "
             f"({source.meta['env_steps']:,} env steps of {ckpt.trained_task(source.config)})")  # fmt: skip
     return fns.init_runner(key, params), 0, 0.0
