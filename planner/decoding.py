@@ -42,14 +42,16 @@ class DecodeConfig:
 
     grammar_steps: which steps a non-final line may hold ("present", "useful" or
     "valid", see `planner.grammar.plan_grammar`); "none" decodes without a grammar
-    (verified mode on a backend without GBNF). repairs: back-prompts after an invalid
+    (verified mode on a backend without GBNF). The default, "present", only spells (any
+    step naming an object in the scene): the model plans, the verifier checks, as in the
+    main job; "valid" encodes the world's rules in the grammar. repairs: back-prompts after an invalid
     plan in verified mode. fallback: use the symbolic plan when no repair succeeds
     (otherwise the result is a failure). shortest: verified mode also demands the
     shortest plan's length (the symbolic planner is the judge).
     """
 
     mode: str = "verified"
-    grammar_steps: str = "valid"
+    grammar_steps: str = "present"
     max_steps: int = 10
     repairs: int = 2
     fallback: bool = True
