@@ -18,7 +18,7 @@ for the base model, `--model PATH` adds the same modes for a user GGUF), `symbol
 shortest plan). The attribution table counts each LLM row's first plans that were valid with no
 repair or fallback, and of those the ones as short as the symbolic plan (`first_try_*` in --json).
 Executors: `all`, `distilled`, `moe`, `plan_tuned`, `complex` (checkpoints; `NAME=PATH` overrides
-the default checkpoints/NAME; a missing checkpoint skips its rows with a note), `oracle` (the BFS
+the default checkpoints/NAME, or adds a row named NAME; a missing checkpoint skips its rows with a note), `oracle` (the BFS
 expert of train/oracle.py on the true state: a perfect executor), `explorer` and `explorer-all` (its
 search on the cells of the last 4 views or of every view, train/explorer.py). `moe` is the original's
 mixture of experts (train/moe.py: a mission gate over four frozen experts). `plan_tuned` is ours, beyond
@@ -141,12 +141,14 @@ class Row:
 
 
 def parse_executors(text: str) -> dict[str, str | None]:
-    """'all,distilled=PATH,oracle' -> {name: checkpoint path (None for the experts)}."""
+    """'all,distilled=PATH,oracle,mine=PATH' -> {name: checkpoint path (None for the experts)}; a name of
+    EXECUTORS without a path is its default checkpoint, any other name needs one (a new row)."""
     out = {}
     for item in filter(None, (part.strip() for part in text.split(","))):
         name, _, path = item.partition("=")
-        if name not in EXECUTORS:
-            raise UsageError(f"unknown executor {name!r}; choose from {', '.join(EXECUTORS)} (NAME=PATH for a checkpoint)")
+        if name not in EXECUTORS and not (name and path):
+            raise UsageError(f"unknown executor {name!r}; choose from {', '.join(EXECUTORS)} or name a checkpoint "
+                             "(NAME=PATH)")
         if name in EXPERTS and path:
             raise UsageError(f"the {name} executor takes no checkpoint")
         out[name] = None if name in EXPERTS else (path or CHECKPOINT_DEFAULTS[name])
@@ -314,7 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--planner", default=DEFAULT_PLANNERS, help=f"comma list of {', '.join(PLANNERS)} (default {DEFAULT_PLANNERS})")
     p.add_argument("--executor", default=DEFAULT_EXECUTORS,
-                   help=f"comma list of {', '.join(EXECUTORS)}, NAME=PATH for a checkpoint (default {DEFAULT_EXECUTORS})")
+                   help=f"comma list of {', '.join(EXECUTORS)}, NAME=PATH for a checkpoint (a known NAME's "
+                        f"or a new row's; default {DEFAULT_EXECUTORS})")
     p.add_argument("--model", action="append", default=[], metavar="PATH",
                    help="a user GGUF file or hf:OWNER/REPO/FILE.gguf: adds its rows for the LLM modes in --planner (verified if none); repeatable")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="eval seed (default: train/evaluate.py's)")

@@ -380,3 +380,6 @@ def test_benchmark_rejects_unknown_names(capsys):
     assert bench.main(["--planner", "gpt5"]) == 2
     assert bench.main(["--executor", "oracle=some/path"]) == 2
     assert "unknown planner 'gpt5'" in capsys.readouterr().err
+    assert bench.main(["--executor", "mine"]) == 2 and "unknown executor 'mine'" in capsys.readouterr().err
+    assert bench.parse_executors("plan_tuned,mine=runs/x,oracle") == dict(plan_tuned="checkpoints/plan_tuned",
+                                                                          mine="runs/x", oracle=None)  # fmt: skip
