@@ -16,7 +16,8 @@ import pytest
 from train import checkpoint as ckpt
 from train import evaluate as ev
 from train import ppo
-from train.network import NetworkConfig, init_params
+from train.network import NetworkConfig, init_params, widen_frames
+from train.update_loop import _init_params_from
 
 ROOT = Path(__file__).resolve().parent.parent
 CFG = ppo.PPOConfig(task="toggle", num_envs=64, num_steps=8, num_minibatches=2)
@@ -197,9 +198,6 @@ def test_a_checkpoint_saved_on_two_devices_loads_on_one(tmp_path):
 
 
 def test_init_from_a_shorter_frame_stack_widens_it_and_nothing_else(tmp_path, state):
-    from train.network import widen_frames
-    from train.update_loop import _init_params_from
-
     params, _ = state
     save(tmp_path / "run" / "ckpt", state)
     _, widened = _init_params_from(tmp_path / "run", NetworkConfig(frames=8))

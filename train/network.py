@@ -257,6 +257,8 @@ def widen_frames(params, from_frames: int, to_frames: int):
     channels, rows = conv.shape[2] // from_frames, direction.shape[0] // from_frames
     if conv.shape[2] != channels * from_frames or direction.shape[0] != rows * from_frames:
         raise ValueError(f"these parameters are not those of a {from_frames}-frame network")
+    if to_frames == from_frames:
+        return params
     added = to_frames - from_frames
     conv = jnp.concatenate([jnp.zeros(conv.shape[:2] + (added * channels, conv.shape[3]), conv.dtype), conv], axis=2)
     direction = jnp.concatenate([jnp.zeros((added * rows, direction.shape[1]), direction.dtype), direction])

@@ -122,15 +122,12 @@ def _init_params_from(path, network: NetworkConfig):
         source_network = NetworkConfig.from_dict(peek.config["network"])
     except (KeyError, TypeError, ValueError) as e:
         raise ckpt.CheckpointError(f"--init-from {peek.path}: unreadable network config ({e})") from None
-    shorter_stack = source_network.frames < network.frames
-    if dataclasses.replace(source_network, frames=network.frames) != network or source_network.frames > network.frames:
-        raise ckpt.CheckpointError(f"--init-from {peek.path}: its network config differs from this run's"
-                                   + (f" (frames {source_network.frames}, this run {network.frames}: a stack can "
-                                      "only be widened)" if source_network.frames > network.frames else ""))
+    narrower = source_network.frames > network.frames
+    if narrower or dataclasses.replace(source_network, frames=network.frames) != network:
+        why = f" (frames {source_network.frames}, this run {network.frames}: a stack can only be widened)" if narrower else ""
+        raise ckpt.CheckpointError(f"--init-from {peek.path}: its network config differs from this run's{why}")
     like = jax.eval_shape(lambda k: init_params(k, source_network)[1], jax.random.key(0))
     source = ckpt.load(peek.path, params_like=like)
-    if not shorter_stack:
-        return source, source.params
     return source, widen_frames(source.params, source_network.frames, network.frames)
 
 
