@@ -32,20 +32,12 @@ import numpy as np  # noqa: E402
 
 import jaxgrid  # noqa: E402
 from jaxgrid import wrappers as W  # noqa: E402
-from jaxgrid.constants import GOAL  # noqa: E402
-from jaxgrid.missions import KIND_NAMES, MISSION_KIND, MISSION_TARGET_COLOUR, MISSION_TARGET_TYPE  # noqa: E402
+from jaxgrid.missions import KIND_NAMES, MISSION_KIND  # noqa: E402
+from jaxgrid.observation import target_in_frames  # noqa: E402
 from train import checkpoint as ckpt  # noqa: E402
 from train.evaluate import eval_keys, eval_layouts  # noqa: E402
 from train.executors import load_executor  # noqa: E402
 from train.oracle import oracle_decision  # noqa: E402
-
-
-def target_in_frames(image: jax.Array, mission_id: jax.Array) -> jax.Array:
-    """(..., F, 7, 7, 3) frames, (...,) mission ids -> (..., F) whether the target is in each frame."""
-    kind_type = jnp.asarray(MISSION_TARGET_TYPE)[mission_id][..., None, None, None]
-    colour = jnp.asarray(MISSION_TARGET_COLOUR)[mission_id][..., None, None, None]
-    hit = (image[..., 0] == kind_type) & ((image[..., 1] == colour) | (kind_type == GOAL))
-    return hit.any(axis=(-2, -1))
 
 
 @functools.lru_cache(maxsize=None)

@@ -12,8 +12,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxgrid.constants import DOOR, DOOR_OPEN, EMPTY, GREY, GRID_SIZE, VIEW_SIZE, WALL
-from jaxgrid.missions import MISSION_TOKENS
+from jaxgrid.constants import DOOR, DOOR_OPEN, EMPTY, GOAL, GREY, GRID_SIZE, VIEW_SIZE, WALL
+from jaxgrid.missions import MISSION_TARGET_COLOUR, MISSION_TARGET_TYPE, MISSION_TOKENS
 from jaxgrid.state import EnvState, Observation
 
 AGENT_VIEW_X, AGENT_VIEW_Y = VIEW_SIZE // 2, VIEW_SIZE - 1
@@ -140,3 +140,12 @@ def observe(state: EnvState, see_through_walls: bool = True) -> Observation:
         mission=jnp.asarray(MISSION_TOKENS)[state.mission_id],
         mission_id=state.mission_id,
     )
+
+
+def target_in_frames(image: jax.Array, mission_id: jax.Array) -> jax.Array:
+    """(..., F, 7, 7, 3) encoded frames, (...,) mission ids -> (..., F) whether each frame shows the mission's
+    target: its object (type and colour), or any goal cell for "go to goal"."""
+    kind_type = jnp.asarray(MISSION_TARGET_TYPE)[mission_id][..., None, None, None]
+    colour = jnp.asarray(MISSION_TARGET_COLOUR)[mission_id][..., None, None, None]
+    hit = (image[..., 0] == kind_type) & ((image[..., 1] == colour) | (kind_type == GOAL))
+    return hit.any(axis=(-2, -1))

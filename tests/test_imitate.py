@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxgrid.observation import target_in_frames
 from train import checkpoint as ckpt
 from train import imitate
 from train.executors import load_model
@@ -28,6 +29,8 @@ def test_config_checks_and_schedule():
         TINY.replace(oracle_decay=0.0)
     with pytest.raises(ValueError, match="teacher"):
         TINY.replace(teacher="human")
+    with pytest.raises(ValueError, match="label_where"):
+        TINY.replace(label_where="somewhere")
     assert TINY.num_updates == 24
     assert float(TINY.oracle_prob_at(0)) == 0.5
     assert float(TINY.oracle_prob_at(6)) == pytest.approx(0.25)
@@ -53,10 +56,15 @@ def test_every_step_is_labelled_with_the_oracles_action(rollout):
     np.testing.assert_array_equal(traj.label[0], jax.vmap(oracle_action)(runner.env.env))
     assert float(stats["oracle_prob"]) == 0.5
     np.testing.assert_array_equal(traj.allowed, jax.nn.one_hot(traj.label, 7, dtype=bool))  # target "oracle"
-    fns = imitate.make_imitation(TINY.replace(target="shortest"))
-    _, traj, _, _ = jax.jit(fns.rollout)(runner)
+    assert traj.imitated.all()  # label_where "all"
+    fns = imitate.make_imitation(TINY.replace(target="shortest", label_where="target-seen"))
+    _, traj, _, stats = jax.jit(fns.rollout)(runner)
     np.testing.assert_array_equal(traj.allowed[0], jax.vmap(optimal_actions)(runner.env.env))
     assert traj.allowed[jnp.arange(TINY.num_steps)[:, None], jnp.arange(TINY.num_envs)[None], traj.label].all()
+    # imitated where the stack shows the goal, on the observation the label is for
+    seen = np.asarray(target_in_frames(traj.obs.image, traj.obs.mission_id).any(-1))
+    np.testing.assert_array_equal(traj.imitated, seen)
+    assert 0 < seen.mean() < 1 and float(stats["imitated"]) == pytest.approx(seen.mean())
 
 
 @pytest.mark.slow  # a second rollout compile
@@ -79,11 +87,19 @@ def test_loss_is_cross_entropy_to_the_labels(rollout):
     runner, traj, returns, _ = rollout
     fns = imitate.make_imitation(TINY.replace(label_smoothing=0.0, vf_coef=0.0))  # the loss's setup, not compiled
     obs = jax.tree.map(lambda x: x[0], traj.obs)
-    total, aux = imitate._loss(fns.setup, runner.params, (obs, traj.label[0], traj.allowed[0], returns[0]))
+    every = jnp.ones(TINY.num_envs, bool)
+    total, aux = imitate._loss(fns.setup, runner.params, (obs, traj.label[0], traj.allowed[0], every, returns[0]))
     pi, _ = fns.setup.model.apply({"params": runner.params}, obs, fns.setup.mission_table(runner.params))
-    expected = -jnp.take_along_axis(jax.nn.log_softmax(pi.logits), traj.label[0][:, None], axis=1).mean()
-    np.testing.assert_allclose(total, expected, rtol=1e-5)
+    ce = -jnp.take_along_axis(jax.nn.log_softmax(pi.logits), traj.label[0][:, None], axis=1)[:, 0]
+    np.testing.assert_allclose(total, ce.mean(), rtol=1e-5)
     assert 0.0 <= float(aux["agreement"]) <= 1.0
+    # with a mask (label_where): the mean over the imitated states; the others' labels do not matter
+    half = jnp.arange(TINY.num_envs) % 2 == 0
+    total, _ = imitate._loss(fns.setup, runner.params, (obs, traj.label[0], traj.allowed[0], half, returns[0]))
+    np.testing.assert_allclose(total, ce[::2].mean(), rtol=1e-5)
+    other = jnp.where(half, traj.label[0], (traj.label[0] + 1) % 7)
+    again, _ = imitate._loss(fns.setup, runner.params, (obs, other, traj.allowed[0], half, returns[0]))
+    np.testing.assert_allclose(again, total, rtol=1e-6)
 
 
 @pytest.mark.slow

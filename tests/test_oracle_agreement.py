@@ -1,4 +1,4 @@
-"""benchmarks/oracle_agreement.py: the target-in-view test on frames, the per-kind rows, the CLI's errors."""
+"""benchmarks/oracle_agreement.py: the target-in-view test on frames (jaxgrid.observation), the per-kind rows, the CLI's errors."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import numpy as np
 from benchmarks import oracle_agreement as oa
 from jaxgrid.constants import BALL, COLOUR_TO_IDX, GOAL, GREEN, KEY
 from jaxgrid.missions import MISSION_KIND, mission_id
+from jaxgrid.observation import target_in_frames
 
 
 def test_target_in_frames_needs_type_and_colour_except_for_the_goal():
@@ -15,9 +16,9 @@ def test_target_in_frames_needs_type_and_colour_except_for_the_goal():
     frames[1, 0, 2, 3] = (BALL, COLOUR_TO_IDX["blue"], 0)  # a ball of another colour
     frames[2, 0, 6, 6] = (GOAL, GREEN, 0)
     ids = np.array([mission_id("go to red ball"), mission_id("go to red ball"), mission_id("go to goal")])
-    assert np.asarray(oa.target_in_frames(frames, ids))[:, 0].tolist() == [True, False, True]
+    assert np.asarray(target_in_frames(frames, ids))[:, 0].tolist() == [True, False, True]
     frames[0, 0, 2, 3, 0] = KEY  # a red key is not the red ball
-    assert not bool(oa.target_in_frames(frames, ids)[0, 0])
+    assert not bool(target_in_frames(frames, ids)[0, 0])
 
 
 def test_agreement_rows_split_by_kind_and_view():

@@ -9,12 +9,14 @@ stack. Every update, the envs are stepped by a mixture of the two (the oracle's 
 probability `oracle_prob`, decaying linearly to 0 over the first `oracle_decay` of the run,
 else the learner's own, greedy by default: the behaviour that is evaluated), and every visited
 state is labelled with the oracle's action and its set of equally short actions (`--teacher
-explorer`: train/explorer.py's expert on the cells of the last 4 views, what the frame stack
-shows; its memory starts afresh at every episode and every rollout of `num_steps`). The learner
+explorer`: train/explorer.py's expert on the cells of the stack's views, as many as the network has
+frames; its memory starts afresh at every episode and every rollout of `num_steps`). The learner
 is then trained on that batch for `num_epochs` x `num_minibatches` Adam steps of cross-entropy
 to the label (smoothed by `label_smoothing`), or with `--target shortest` of -log the
 probability of the set, so the data always comes from the learner's current state distribution
-(DAgger's aggregation replaced by always-fresh on-policy batches). The critic regresses the
+(DAgger's aggregation replaced by always-fresh on-policy batches). `--label-where target-seen`
+keeps the policy loss to the states whose frame stack shows the target, where the oracle's way
+can mostly be read off what the learner sees; elsewhere the learner keeps its own search. The critic regresses the
 batch's GAE returns (`vf_coef`), so a PPO fine-tune starts from a fitted value function.
 Why one-hot labels with smoothing, and what imitation of a full-state teacher cannot give:
 docs/DESIGN.md, "Imitating the oracle".
@@ -42,9 +44,10 @@ from flax import struct
 from jax.sharding import PartitionSpec as P
 
 from jaxgrid import wrappers as W
+from jaxgrid.observation import target_in_frames
 from train import curves, update_loop
 from train.cli import config_field
-from train.explorer import FRAME_STACK_WINDOW, explorer_decision, initial_memory, remember
+from train.explorer import explorer_decision, initial_memory, remember
 from train.network import ActorCritic
 from train.oracle import oracle_decision
 from train.ppo_algorithm import gae, learning_rate, shuffled_indices
@@ -65,6 +68,10 @@ class ImitateConfig(PPOConfig):
     teacher: str = config_field("oracle", "who labels: the BFS oracle on the full state, or train/explorer.py's expert on "
                                 "the cells of the frame stack's views (it sees what the learner sees)",
                                 choices=("oracle", "explorer"))  # fmt: skip
+    label_where: str = config_field("all", "which states the policy imitates on: all of them, or only those whose frame "
+                                    "stack shows the mission's target, where the way can be read off what the learner "
+                                    "sees (the critic still regresses every state)",
+                                    choices=("all", "target-seen"))  # fmt: skip
     label_smoothing: float = config_field(0.02, "label smoothing of the oracle's one-hot action (target oracle)")
     vf_coef: float = config_field(0.5, "weight of the critic's regression on the GAE returns")
     num_epochs: int = config_field(16, "epochs over each batch: labels are dear (the oracle), Adam steps cheap",
@@ -81,6 +88,8 @@ class ImitateConfig(PPOConfig):
             raise ValueError(f"target must be oracle or shortest, got {self.target!r}")
         if self.teacher not in ("oracle", "explorer"):
             raise ValueError(f"teacher must be oracle or explorer, got {self.teacher!r}")
+        if self.label_where not in ("all", "target-seen"):
+            raise ValueError(f"label_where must be all or target-seen, got {self.label_where!r}")
         if not 0.0 < self.oracle_decay <= 1.0:
             raise ValueError(f"oracle_decay must be in (0, 1], got {self.oracle_decay}")
 
@@ -98,6 +107,7 @@ class Labelled:
     label: jax.Array  # (N,) int32, the oracle's action
     allowed: jax.Array  # (N, 7) bool, the equally short actions (target "shortest"; else the label one-hot)
     learner_action: jax.Array  # (N,) int32, the learner's own choice (executed or not)
+    imitated: jax.Array  # (N,) bool, the policy loss applies (label_where)
     value: jax.Array
     reward: jax.Array
     terminated: jax.Array
@@ -113,14 +123,14 @@ def rollout(s: UpdateSetup, runner: Runner):
     vstep = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
     beta = cfg.oracle_prob_at(runner.update)
 
-    see_through = s.env_params.see_through_walls
-    fresh = initial_memory(FRAME_STACK_WINDOW)
+    see_through, window = s.env_params.see_through_walls, cfg.network.frames  # the explorer remembers what the stack spans
+    fresh = initial_memory(window)
 
     def teach(env_state, memory):
-        """The teacher's (label, allowed); the explorer's memory starts afresh at each episode and each rollout."""
+        """The teacher's (label, allowed, memory); the explorer's memory starts afresh at each episode and rollout."""
         if cfg.teacher == "oracle":
             return (*jax.vmap(oracle_decision)(env_state), memory)
-        memory = jax.vmap(lambda m, st: remember(m, st, FRAME_STACK_WINDOW, see_through))(memory, env_state)
+        memory = jax.vmap(lambda m, st: remember(m, st, window, see_through))(memory, env_state)
         return (*jax.vmap(explorer_decision)(env_state, memory), memory)
 
     def step(carry, _):
@@ -137,7 +147,11 @@ def rollout(s: UpdateSetup, runner: Runner):
         )
         boot_obs = keep_final_obs(boot_obs, info["final_obs"], terminated, truncated)
         ep_return, ep_length = ep_return + reward, ep_length + 1
-        rec = Labelled(env.obs, label, allowed, mine.astype(jnp.int32), value, reward, terminated, truncated, ep_return, ep_length)
+        imitated = jnp.ones(n_envs, bool)
+        if cfg.label_where == "target-seen":
+            imitated = target_in_frames(env.obs.image, env.obs.mission_id).any(-1)
+        rec = Labelled(env.obs, label, allowed, mine.astype(jnp.int32), imitated, value, reward, terminated, truncated,
+                       ep_return, ep_length)  # fmt: skip
         ended = terminated | truncated
         memory = jnp.where(ended[:, None, None, None], fresh, memory)
         return (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot_obs, memory, key), rec
@@ -152,7 +166,7 @@ def rollout(s: UpdateSetup, runner: Runner):
                      cfg.gamma, cfg.gae_lambda)  # fmt: skip
     runner, stats = _record_episodes(runner.replace(env=env, ep_return=ep_return, ep_length=ep_length, key=key), traj)
     agrees = jnp.take_along_axis(traj.allowed, traj.learner_action[..., None], axis=-1)[..., 0]
-    stats.update(oracle_prob=beta, learner_agreement=agrees.mean())
+    stats.update(oracle_prob=beta, learner_agreement=agrees.mean(), imitated=traj.imitated.mean())
     return runner, traj, returns, stats
 
 
@@ -166,19 +180,21 @@ def imitation_loss(logits: jax.Array, label: jax.Array, allowed: jax.Array, targ
 
 
 def _loss(s: UpdateSetup, params, mb):
-    obs, label, allowed, returns = mb
+    obs, label, allowed, imitated, returns = mb
     cfg = s.cfg
     pi, value = s.model.apply({"params": params}, obs, s.mission_table(params))
-    ce = imitation_loss(pi.logits, label, allowed, cfg.target, cfg.label_smoothing).mean()
+    weight = imitated.astype(jnp.float32)
+    count = jnp.maximum(weight.sum(), 1.0)
+    ce = (weight * imitation_loss(pi.logits, label, allowed, cfg.target, cfg.label_smoothing)).sum() / count
     v_loss = jnp.square(returns - value).mean()
-    agreement = jnp.take_along_axis(allowed, jnp.argmax(pi.logits, axis=-1)[:, None], axis=-1).mean()
-    return ce + cfg.vf_coef * v_loss, dict(ce=ce, v_loss=v_loss, agreement=agreement)
+    agrees = jnp.take_along_axis(allowed, jnp.argmax(pi.logits, axis=-1)[:, None], axis=-1)[:, 0]
+    return ce + cfg.vf_coef * v_loss, dict(ce=ce, v_loss=v_loss, agreement=(weight * agrees).sum() / count)
 
 
 def learn(s: UpdateSetup, runner: Runner, traj: Labelled, returns):
     """num_epochs x num_minibatches Adam steps of cross-entropy to the oracle's labels -> (runner, metrics)."""
     cfg = s.cfg
-    batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), (traj.obs, traj.label, traj.allowed, returns))
+    batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), (traj.obs, traj.label, traj.allowed, traj.imitated, returns))
     batch = jax.tree.map(lambda x: s.constrain(x, P()), batch)  # as PPO's learn: one all-gather per update
 
     def minibatch_step(carry, mb):
@@ -228,7 +244,7 @@ def make_imitation(cfg: ImitateConfig, mesh=None) -> ImitationFunctions:
 
 LOSS_KEYS = ("total_loss", "ce", "v_loss", "grad_norm", "explained_var")
 CSV_FIELDS = ("lr", "mean_return", "success", "mean_length", "episodes", "oracle_prob", "learner_agreement",
-              "agreement") + LOSS_KEYS  # fmt: skip
+              "agreement", "imitated") + LOSS_KEYS  # fmt: skip
 
 
 def plot_curve(csv_path: Path, png_path: Path, title: str):
@@ -245,6 +261,8 @@ def plot_curve(csv_path: Path, png_path: Path, title: str):
     a.set_title(f"{title}: last 100 training episodes")
     b.plot(steps, 100 * col["learner_agreement"], label="on its own states (rollout)")
     b.plot(steps, 100 * col["agreement"], label="on the batch (after training)")
+    if "imitated" in col:
+        b.plot(steps, 100 * col["imitated"], label="states imitated (--label-where)", ls="--")
     b.set_ylim(0, 100)
     b.set_title("argmax agreement with the oracle (with --target shortest: in its shortest set), %")
     for k in ("ce", "v_loss"):
