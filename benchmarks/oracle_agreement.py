@@ -4,6 +4,7 @@ mission's target is in view.
 
     python benchmarks/oracle_agreement.py checkpoints/distilled --task all
     python benchmarks/oracle_agreement.py runs/imitate-all --task goto_object --json out/agree.json
+    python benchmarks/oracle_agreement.py explorer --task all    # the expert that sees what the stack shows
 
 The executor plays `train/evaluate.py`'s fixed eval episodes greedily; at every step of an
 unfinished episode the oracle (train/oracle.py, full state) gives the set of actions that
@@ -34,9 +35,8 @@ import jaxgrid  # noqa: E402
 from jaxgrid import wrappers as W  # noqa: E402
 from jaxgrid.missions import KIND_NAMES, MISSION_KIND  # noqa: E402
 from jaxgrid.observation import target_in_frames  # noqa: E402
-from train import checkpoint as ckpt  # noqa: E402
 from train.evaluate import eval_keys, eval_layouts  # noqa: E402
-from train.executors import load_executor  # noqa: E402
+from train.executors import EXPERTS, make_executor, stateful  # noqa: E402
 from train.oracle import oracle_decision  # noqa: E402
 
 
@@ -44,15 +44,17 @@ from train.oracle import oracle_decision  # noqa: E402
 def _episodes_fn(policy, env_params: jaxgrid.EnvParams, frames: int):
     step = jax.vmap(jaxgrid.step, in_axes=(0, 0, 0, None))
 
+    init_memory, act = stateful(policy)
+
     @jax.jit
     def run(policy_params, states, obs, key):
         stacked = jax.vmap(lambda o: W.stack_first(o, frames))(obs)
         n = states.step_count.shape[0]
 
         def body(carry, _):
-            state, stacked, active, reward, key = carry
+            state, stacked, active, reward, memory, key = carry
             key, k_act, k_env = jax.random.split(key, 3)
-            action = policy(policy_params, state, stacked, k_act)
+            action, memory = act(policy_params, state, stacked, k_act, memory)
             label, allowed = jax.vmap(oracle_decision)(state)
             shortest = jnp.take_along_axis(allowed, action[:, None], axis=1)[:, 0]
             hits = target_in_frames(stacked.image, stacked.mission_id)  # (E, frames)
@@ -61,10 +63,10 @@ def _episodes_fn(policy, env_params: jaxgrid.EnvParams, frames: int):
             stacked = jax.vmap(W.stack_push)(stacked, obs)
             reward = reward + jnp.where(active, r, 0.0)
             active = active & ~(terminated | truncated)
-            return (state, stacked, active, reward, key), record
+            return (state, stacked, active, reward, memory, key), record
 
-        init = (states, stacked, jnp.ones(n, bool), jnp.zeros(n, jnp.float32), key)
-        (_, _, _, reward, _), records = jax.lax.scan(body, init, None, length=env_params.max_steps)
+        init = (states, stacked, jnp.ones(n, bool), jnp.zeros(n, jnp.float32), init_memory(states), key)
+        (_, _, _, reward, _, _), records = jax.lax.scan(body, init, None, length=env_params.max_steps)
         return reward, records
 
     return run
@@ -109,18 +111,20 @@ def format_rows(rows: list[dict], header: str) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="benchmarks/oracle_agreement.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("checkpoint", help="an executor checkpoint (run folder, ckpt/ folder or step directory)")
+    p.add_argument("checkpoint", help="an executor checkpoint (run folder, ckpt/ folder or step directory), or a "
+                   f"built-in expert: {', '.join(EXPERTS)} (the explorers' agreement is the ceiling of what a learner "
+                   "that sees as much can reach)")
     p.add_argument("--task", default="all", choices=jaxgrid.TASKS)
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--json", metavar="PATH", help="write one record per row")
     args = p.parse_args(argv)
     if args.episodes <= 0:
         p.error("--episodes must be positive")
-    try:
-        executor, meta = load_executor("model", args.checkpoint)
-    except ckpt.CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
+    executor, meta = make_executor(args.checkpoint, args.checkpoint)
+    if executor is None:
+        print(f"error: {meta.removeprefix('skipped: ')}", file=sys.stderr)
         return 2
+    meta = dict(meta, checkpoint=meta["checkpoint"] or args.checkpoint)
     env_params = jaxgrid.params_for_task(args.task)
     states, obs = eval_layouts(env_params, eval_keys(args.task, args.episodes))
     reward, records = jax.device_get(

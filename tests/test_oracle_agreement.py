@@ -1,8 +1,12 @@
-"""benchmarks/oracle_agreement.py: the target-in-view test on frames (jaxgrid.observation), the per-kind rows, the CLI's errors."""
+"""benchmarks/oracle_agreement.py: the target-in-view test on frames (jaxgrid.observation), the per-kind rows, the
+CLI on the oracle itself and its errors."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
+import pytest
 
 from benchmarks import oracle_agreement as oa
 from jaxgrid.constants import BALL, COLOUR_TO_IDX, GOAL, GREEN, KEY
@@ -42,3 +46,13 @@ def test_bad_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):
     assert oa.main([str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: no checkpoint at") and len(err.splitlines()) == 1
+
+
+@pytest.mark.slow  # compiles the episode loop
+def test_the_oracle_itself_takes_a_shortest_action_at_every_step(tmp_path, capsys):
+    out = tmp_path / "agree.json"
+    assert oa.main(["oracle", "--task", "goto_object", "--episodes", "16", "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["checkpoint"] == "oracle" and row["episodes"] == 16 and row["steps"] > 16
+    assert row["oracle_action_pct"] == 100.0 and row["optimal_pct"] == 100.0
+    assert "oracle on goto_object" in capsys.readouterr().out
