@@ -378,3 +378,23 @@ def test_a_widened_frame_stack_acts_as_the_shorter_one_and_can_learn_from_the_ol
         widen_frames(params, 3, 8)
     with pytest.raises(ValueError, match="frames must be at least 1"):
         NetworkConfig(frames=0)
+
+
+def test_without_the_pool_the_view_keeps_its_resolution(obs6):
+    cfg = NetworkConfig(pool=False)
+    assert cfg.image_features == 16 * 64 and NetworkConfig().image_features == 64
+    # a checkpoint's config from before the option reads as the paper's pooled network
+    old = {k: v for k, v in NetworkConfig().to_dict().items() if k != "pool"}
+    assert NetworkConfig.from_dict(old).pool is True
+    model, params = init_params(jax.random.key(0), cfg)
+    feats = jax.eval_shape(lambda p, o: model.apply({"params": p}, o, method=ActorCritic.features), params, obs6)
+    chex.assert_shape(feats, (6, 16 + 16 * 64 + 128))
+    image = lambda o: model.apply({"params": params}, o, method=lambda m, o: m.image(o.image))  # noqa: E731
+    flat = np.asarray(jax.jit(image)(obs6))
+    # the encoder's output equals three XLA convolutions without a pool, relu after each
+    x = jnp.transpose(obs6.image, (0, 2, 3, 1, 4)).reshape(6, 7, 7, -1).astype(jnp.float32) / 255.0
+    for i in range(3):
+        conv = params["image"][f"Conv2x2_{i}"]
+        x = jax.lax.conv_general_dilated(x, conv["kernel"], (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        x = jax.nn.relu(x + conv["bias"])
+    np.testing.assert_allclose(flat, np.asarray(x.reshape(6, -1)), rtol=1e-4, atol=1e-5)

@@ -56,12 +56,19 @@ class NetworkConfig:
     gru_features: int = config_field(128, "mission GRU width")
     hidden: tuple[int, ...] = config_field((64, 64), "hidden layer widths of the actor and of the critic")
     num_actions: int = config_field(NUM_ACTIONS, "actions (the env's; not a choice)")
+    pool: bool = config_field(True, "max-pool after the first convolution (the paper's: the view ends as 1x1 x the last "
+                              "channels); --no-network-pool keeps its resolution (4x4 x the last channels)")
     frames: int = config_field(N_FRAMES, "frames in the stack the executor sees, its memory (the paper: 4); "
                                "--init-from a shorter stack widens it (`widen_frames`)")
 
     def __post_init__(self):
         if self.frames < 1:
             raise ValueError(f"frames must be at least 1, got {self.frames}")
+
+    @property
+    def image_features(self) -> int:
+        """The image encoder's output width: 7x7 -> 6x6 -> (pooled 3x3) -> 2x2 -> 1x1, or 6x6 -> 5x5 -> 4x4."""
+        return self.conv_features[-1] * (1 if self.pool else 16)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -92,9 +99,10 @@ def dense(features: int, name: str | None = None) -> nn.Dense:
 
 
 class ImageEncoder(nn.Module):
-    """(B, frames, 7, 7, 3) uint8 -> (B, 64); frames x channels become the input channels, oldest first."""
+    """(B, frames, 7, 7, 3) uint8 -> (B, image features); frames x channels become the input channels, oldest first."""
 
     features: tuple[int, int, int]
+    pool: bool = True
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
@@ -102,7 +110,9 @@ class ImageEncoder(nn.Module):
             b, f, w, h, c = image.shape
             image = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(b, w, h, f * c)
         # relu and max commute: pooling first applies the relu to a quarter of the values
-        x = Conv2x2(self.features[0], input_scale=1.0 / 255.0, pool=True)(image)
+        x = Conv2x2(self.features[0], input_scale=1.0 / 255.0, pool=self.pool)(image)
+        if not self.pool:
+            x = nn.relu(x)
         x = nn.relu(Conv2x2(self.features[1])(x))
         x = nn.relu(Conv2x2(self.features[2])(x))
         return x.reshape(x.shape[0], -1)
@@ -171,11 +181,11 @@ class ActorCritic(nn.Module):
 
     def setup(self):
         cfg = self.config
-        self.image = ImageEncoder(cfg.conv_features)
+        self.image = ImageEncoder(cfg.conv_features, cfg.pool)
         self.direction = dense(cfg.direction_features)
         self.embed = nn.Embed(cfg.vocab_size, cfg.embed_dim, embedding_init=nn.initializers.normal(1.0))
         self.gru = MissionGRU(cfg.gru_features)
-        n_features = cfg.direction_features + cfg.conv_features[-1] + cfg.gru_features
+        n_features = cfg.direction_features + cfg.image_features + cfg.gru_features
         self.actor = MLPParams((n_features, *cfg.hidden, cfg.num_actions))
         self.critic = MLPParams((n_features, *cfg.hidden, 1))
 
@@ -195,7 +205,8 @@ class ActorCritic(nn.Module):
         return direction, self.image(obs.image)
 
     def features(self, obs: StackedObservation, table: jax.Array | None = None) -> jax.Array:
-        """(B, 208) = [direction 16, image 64, mission 128], the heads' input."""
+        """(B, 208) = [direction 16, image 64, mission 128], the heads' input, at the paper's sizes
+        (the image's width is `NetworkConfig.image_features`)."""
         if table is None:
             table = self.mission_table()
         return jnp.concatenate([*self._direction_image(obs), table[obs.mission_id]], axis=-1)
