@@ -16,8 +16,8 @@ to the label (smoothed by `label_smoothing`), or with `--target shortest` of -lo
 probability of the set, so the data always comes from the learner's current state distribution
 (DAgger's aggregation replaced by always-fresh on-policy batches). `--label-where target-seen`
 keeps the policy loss to the states whose frame stack shows the target, where the oracle's way
-can mostly be read off what the learner sees; elsewhere the learner keeps its own search. The critic regresses the
-batch's GAE returns (`vf_coef`), so a PPO fine-tune starts from a fitted value function.
+can mostly be read off what the learner sees; elsewhere the learner keeps its own search. The
+critic regresses the batch's GAE returns (`vf_coef`), so a PPO fine-tune starts from a fitted value function.
 Why one-hot labels with smoothing, and what imitation of a full-state teacher cannot give:
 docs/DESIGN.md, "Imitating the oracle".
 
@@ -123,7 +123,8 @@ def rollout(s: UpdateSetup, runner: Runner):
     vstep = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
     beta = cfg.oracle_prob_at(runner.update)
 
-    see_through, window = s.env_params.see_through_walls, cfg.network.frames  # the explorer remembers what the stack spans
+    # the explorer remembers as many views as the stack spans
+    see_through, window = s.env_params.see_through_walls, cfg.network.frames
     fresh = initial_memory(window)
 
     def teach(env_state, memory):

@@ -56,8 +56,8 @@ class NetworkConfig:
     gru_features: int = config_field(128, "mission GRU width")
     hidden: tuple[int, ...] = config_field((64, 64), "hidden layer widths of the actor and of the critic")
     num_actions: int = config_field(NUM_ACTIONS, "actions (the env's; not a choice)")
-    pool: bool = config_field(True, "max-pool after the first convolution (the paper's: the view ends as 1x1 x the last "
-                              "channels); --no-network-pool keeps its resolution (4x4 x the last channels)")
+    pool: bool = config_field(True, "max-pool after the first convolution (the paper's: the view ends as 1x1 x the "
+                              "last channels); --no-network-pool keeps its resolution (4x4 x the last channels)")
     frames: int = config_field(N_FRAMES, "frames in the stack the executor sees, its memory (the paper: 4); "
                                "--init-from a shorter stack widens it (`widen_frames`)")
 
