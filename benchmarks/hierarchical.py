@@ -79,7 +79,7 @@ CHECKPOINTS = ("all", "distilled", "moe", "plan_tuned", "plan_tuned_f16", "gener
 EXECUTORS = (*CHECKPOINTS, *EXPERTS)
 CHECKPOINT_DEFAULTS = {name: f"checkpoints/{name}" for name in CHECKPOINTS}
 DEFAULT_PLANNERS = "verified,symbolic"
-DEFAULT_EXECUTORS = "all,distilled,moe,plan_tuned,plan_tuned_f16,generalist_f8,generalist_f16,complex,oracle"
+DEFAULT_EXECUTORS = ",".join((*CHECKPOINTS, "oracle"))  # every committed executor, then the ceiling
 TASK = "complex"
 
 # SPEC Part B 8: Table 10 (mean reward x 100; likely 10-episode means); Table 11 is in hierarchical_output.py.
