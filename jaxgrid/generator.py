@@ -12,6 +12,8 @@ training does not call this per step anyway (see `wrappers.LayoutPool`).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -296,14 +298,20 @@ def _sample_layout(key: jax.Array, params: EnvParams):
     return state, ok
 
 
+@functools.lru_cache(maxsize=None)
+def _layout_shapes(params: EnvParams):
+    """The shapes of `_sample_layout`'s (state, ok), traced once per params: they do not depend on the key,
+    and tracing the sampler is most of the cost of tracing `generate`."""
+    return jax.eval_shape(_sample_layout, jax.random.key(0), params)
+
+
 def generate(key: jax.Array, params: EnvParams) -> EnvState:
     """A fresh solvable layout (jittable; vmap it for many).
 
     Draws candidates until one is acceptable; the loop starts from a placeholder marked
     unacceptable, so the sampler appears once in the compiled program.
     """
-    shapes = jax.eval_shape(_sample_layout, key, params)
-    placeholder = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    placeholder = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), _layout_shapes(params))
 
     def cond(carry):
         _, _, ok, tries = carry

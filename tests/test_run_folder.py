@@ -64,6 +64,19 @@ def test_checkpoint_timer():
     assert not loop.checkpoint_due()
 
 
+def test_plot_timer_draws_the_first_time_then_at_most_every_plot_seconds(monkeypatch):
+    from train import run_folder
+
+    now = [100.0]
+    monkeypatch.setattr(run_folder.time, "perf_counter", lambda: now[0])
+    loop = HostLoop("[t]", total=5, ckpt_minutes=0.0, log=lambda _: None)
+    assert loop.plot_due()
+    now[0] += run_folder.PLOT_SECONDS - 1
+    assert not loop.plot_due()
+    now[0] += 1
+    assert loop.plot_due() and not loop.plot_due()
+
+
 def test_a_stop_right_after_a_periodic_checkpoint_does_not_save_the_step_again():
     """A signal after the periodic save of step 2: the closing save would write step 2 twice (orbax refuses)."""
     loop = HostLoop("[t]", total=5, ckpt_minutes=0.0, log=lambda _: None)

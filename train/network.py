@@ -29,7 +29,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import distrax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -39,6 +38,7 @@ from jaxgrid import MISSION_TOKENS, NUM_ACTIONS, NUM_MISSIONS
 from jaxgrid.missions import VOCAB_SIZE
 from jaxgrid.wrappers import N_FRAMES, StackedObservation
 from train.cli import config_field
+from train.categorical import Categorical
 from train.conv2x2 import Conv2x2
 from train.mission_gru import MissionGRU, prefix_forest
 
@@ -166,7 +166,7 @@ def side_by_side(a, b):
 
 
 class ActorCritic(nn.Module):
-    """The executor. `__call__(obs, table)` -> (distrax.Categorical over 7 actions, value (B,)).
+    """The executor. `__call__(obs, table)` -> (`Categorical` over 7 actions, value (B,)).
 
     `table` is `mission_table(ids)` computed with the same parameters; when omitted it is
     computed over all 55 missions inside the call (one GRU pass either way).
@@ -224,7 +224,7 @@ class ActorCritic(nn.Module):
 
     def __call__(self, obs: StackedObservation, table: jax.Array | None = None):
         out = self._heads(side_by_side(self.actor(), self.critic()), obs, table)
-        return distrax.Categorical(logits=out[:, :-1]), out[:, -1]
+        return Categorical.from_logits(out[:, :-1]), out[:, -1]
 
     def logits(self, obs: StackedObservation, table: jax.Array | None = None) -> jax.Array:
         """The actor alone (B, 7), for distillation (the critic is not computed)."""

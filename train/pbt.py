@@ -366,7 +366,7 @@ def train_population(
                             f"(agent {best}) mean {scores.mean():.3f}")  # fmt: skip
                 if loop.checkpoint_due():
                     run.save(loop.done, run.wall0 + loop.elapsed_s)
-                    if run.lead:
+                    if run.lead and loop.plot_due():
                         plot_population(run.folder.out, n)
     finally:
         run.folder.close()

@@ -243,6 +243,9 @@ class RunFolder:
             self._writer = None
 
 
+PLOT_SECONDS = 60.0
+
+
 class HostLoop:
     """Stop conditions, log and checkpoint timers, speed and ETA of one training loop.
 
@@ -259,6 +262,7 @@ class HostLoop:
         self.signal: int | None = None
         self.stop_reason: str | None = None
         self.saved_at: int | None = None  # the step of the last periodic checkpoint
+        self.last_plot: float | None = None
         self._previous: dict = {}
 
     def __enter__(self):
@@ -331,6 +335,16 @@ class HostLoop:
         now = time.perf_counter()
         if now - self.last_ckpt >= self.ckpt_s and self.done < self.total:
             self.last_ckpt, self.saved_at = now, self.done
+            return True
+        return False
+
+    def plot_due(self) -> bool:
+        """Whether to redraw the curve's PNG beside a periodic checkpoint: the first time, then at most every
+        `PLOT_SECONDS` (a PNG takes about a second to draw, longer than a small run's update when checkpoints
+        are frequent); the trainer draws it once more at the end regardless. Resets the timer when it says yes."""
+        now = time.perf_counter()
+        if self.last_plot is None or now - self.last_plot >= PLOT_SECONDS:
+            self.last_plot = now
             return True
         return False
 

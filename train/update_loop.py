@@ -196,7 +196,7 @@ def train(
                 runner, last_metrics = _train_call(algo, cfg, fns, runner, loop, curve, wall0, updates_per_call)
                 if loop.checkpoint_due():
                     _save(algo, folder.out, cfg, runner, wall0 + loop.elapsed_s)
-                    if lead:
+                    if lead and loop.plot_due():
                         algo.plot(curve.path, folder.out / "curve.png", cfg.task)
     finally:
         folder.close()
