@@ -364,12 +364,12 @@ def test_a_widened_frame_stack_acts_as_the_shorter_one_and_can_learn_from_the_ol
     chex.assert_trees_all_equal_shapes(wide, fresh)
     obs8 = older_frames(obs6, 4, jax.random.key(3))
     assert obs8.frames == 8 and obs6.frames == 4
-    pi, value = model.apply({"params": params}, obs6)
+    pi, value = jax.jit(lambda p, o: model.apply({"params": p}, o))(params, obs6)  # jitted: eager runs op by op
     pi8, value8 = jax.jit(lambda p, o: wide_model.apply({"params": p}, o))(wide, obs8)
     np.testing.assert_allclose(pi8.logits, pi.logits, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(value8, value, rtol=1e-5, atol=1e-5)
     # the added weights start at zero but get a gradient: training can learn to use the older frames
-    grads = jax.grad(lambda p: wide_model.apply({"params": p}, obs8)[1].sum())(wide)
+    grads = jax.jit(jax.grad(lambda p: wide_model.apply({"params": p}, obs8)[1].sum()))(wide)
     assert np.abs(grads["image"]["Conv2x2_0"]["kernel"][:, :, : 4 * 3]).max() > 1e-4
     assert np.abs(grads["direction"]["kernel"][: 4 * 4]).max() > 1e-4
     with pytest.raises(ValueError, match="can only widen"):
