@@ -140,9 +140,11 @@ def auto_reset_step(key: jax.Array, state: EnvState, action, params: EnvParams, 
     return _auto_reset_from_row(_random_rows(key, pool), state, action, params, pool)
 
 
+@partial(jax.jit, static_argnames="params")
 def vec_auto_reset_step(key: jax.Array, states: EnvState, actions, params: EnvParams, pool: LayoutPool):
     """`auto_reset_step` over a batch of envs with one key: the pool rows are drawn in one call
-    instead of splitting a key per env (which costs about a fifth of a step)."""
+    instead of splitting a key per env (which costs about a fifth of a step). Jitted, like the
+    other batch helpers here (called from Python, op-by-op dispatch would compile every op)."""
     rows = _random_rows(key, pool, actions.shape)
     return jax.vmap(_auto_reset_from_row, in_axes=(0, 0, 0, None, None))(rows, states, actions, params, pool)
 
@@ -220,13 +222,15 @@ def train_step(key: jax.Array, state: TrainState, action, params: EnvParams, poo
     return _train_step_from_row(_random_rows(key, pool), state, action, params, pool)
 
 
+@partial(jax.jit, static_argnames=("num_envs", "frames"))
 def vec_train_reset(key: jax.Array, pool: LayoutPool, num_envs: int, frames: int = N_FRAMES) -> TrainState:
     """`num_envs` training envs started from random pool rows."""
     states, obs = _pool_row(pool, _random_rows(key, pool, (num_envs,)))
     return TrainState(env=states, obs=jax.vmap(lambda o: stack_first(o, frames))(obs))
 
 
+@partial(jax.jit, static_argnames="params")
 def vec_train_step(key: jax.Array, states: TrainState, actions, params: EnvParams, pool: LayoutPool):
-    """`train_step` over a batch of envs with one key (see `vec_auto_reset_step`)."""
+    """`train_step` over a batch of envs with one key (see `vec_auto_reset_step`); jitted."""
     rows = _random_rows(key, pool, actions.shape)
     return jax.vmap(_train_step_from_row, in_axes=(0, 0, 0, None, None))(rows, states, actions, params, pool)
