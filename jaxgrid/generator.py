@@ -300,8 +300,8 @@ def _sample_layout(key: jax.Array, params: EnvParams):
 
 @functools.lru_cache(maxsize=None)
 def _layout_shapes(params: EnvParams):
-    """The shapes of `_sample_layout`'s (state, ok), traced once per params: they do not depend on the key,
-    and tracing the sampler is most of the cost of tracing `generate`."""
+    """The shapes of `_sample_layout`'s (state, ok), traced once per params (they do not depend on the key), so
+    that each trace of `generate` traces the sampler once, in the loop's body, instead of twice."""
     return jax.eval_shape(_sample_layout, jax.random.key(0), params)
 
 

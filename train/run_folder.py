@@ -243,11 +243,11 @@ class RunFolder:
             self._writer = None
 
 
-PLOT_SECONDS = 60.0
+PLOT_SECONDS = 60.0  # the least time between two redraws of a run's curve PNG beside its periodic checkpoints
 
 
 class HostLoop:
-    """Stop conditions, log and checkpoint timers, speed and ETA of one training loop.
+    """Stop conditions, log, checkpoint and plot timers, speed and ETA of one training loop.
 
     Use as a context manager: inside it SIGINT and SIGTERM only ask the loop to stop after the
     current step (a second SIGINT interrupts at once); the previous handlers are put back on exit.
