@@ -25,9 +25,10 @@ mixture of experts (train/moe.py: a mission gate over four frozen experts). `pla
 the paper: the distilled executor fine-tuned with PPO on the subtask hand-overs of complex
 missions (train/plan_states.py); `plan_tuned_f16` is it with a 16-frame stack (a longer memory,
 `NetworkConfig.frames`), `generalist_f8` and `generalist_f16` the distilled one with 8 and 16 frames fine-tuned
-on subtask worlds and hand-overs alike. The default rows are the paper's table and its ceilings, plus ours:
-{verified, symbolic} x {all, distilled, moe, plan_tuned, plan_tuned_f16, generalist_f8, generalist_f16, oracle},
-and complex end-to-end.
+on subtask worlds and hand-overs alike, `unpooled_f16` a network without the first layer's pool
+(`NetworkConfig.pool`), 16 frames, from oracle imitation and the same fine-tuning. The default rows are the paper's
+table and its ceilings, plus ours: {verified, symbolic} x {all, distilled, moe, plan_tuned, plan_tuned_f16,
+generalist_f8, generalist_f16, unpooled_f16, oracle}, and complex end-to-end.
 
 Output: Table 10 (mean reward x 100 and success rate with 95% intervals, the paper's numbers
 beside), Table 11 (the first 10 episodes), failure attribution per row (invalid plan,
@@ -75,7 +76,8 @@ from train.hierarchy import LoopConfig, run_hierarchical  # noqa: E402
 
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")
-CHECKPOINTS = ("all", "distilled", "moe", "plan_tuned", "plan_tuned_f16", "generalist_f8", "generalist_f16", "complex")
+CHECKPOINTS = ("all", "distilled", "moe", "plan_tuned", "plan_tuned_f16", "generalist_f8", "generalist_f16", "unpooled_f16",
+               "complex")
 EXECUTORS = (*CHECKPOINTS, *EXPERTS)
 CHECKPOINT_DEFAULTS = {name: f"checkpoints/{name}" for name in CHECKPOINTS}
 DEFAULT_PLANNERS = "verified,symbolic"

@@ -53,6 +53,7 @@ MODELS = {
     "plan_tuned_f16": ("plan_tuned widened to 16 frames + PPO on hand-overs (ours)", "all", {}),
     "generalist_f8": ("Distilled widened to 8 frames + PPO on subtasks and hand-overs (ours)", "all", {}),
     "generalist_f16": ("Distilled widened to 16 frames + PPO on subtasks and hand-overs (ours)", "all", {}),
+    "unpooled_f16": ("No first-layer pool, 16 frames: oracle imitation + PPO on subtasks and hand-overs (ours)", "all", {}),
 }
 RESULTS = ROOT / "docs" / "RESULTS.md"
 RESULTS_MARKERS = ("<!-- table8:start -->", "<!-- table8:end -->")
