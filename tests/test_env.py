@@ -309,8 +309,7 @@ def test_vec_steps_match_per_env_steps_and_reset_from_the_pool(pool):
     states = W.vec_train_reset(jax.random.key(1), pool, 6)
     chex.assert_shape(states.obs.image, (6, 4, 7, 7, 3))
     actions = jnp.array([DONE, LEFT, DONE, FORWARD, RIGHT, DONE])
-    new, obs, reward, terminated, truncated, info = jax.jit(W.vec_train_step, static_argnums=3)(
-        jax.random.key(2), states, actions, params, pool)
+    new, obs, reward, terminated, truncated, info = W.vec_train_step(jax.random.key(2), states, actions, params, pool)
     per_env = jax.jit(jax.vmap(lambda s, a: W.train_step(jax.random.key(0), s, a, params, pool)))(states, actions)
     np.testing.assert_array_equal(terminated, per_env[3])
     np.testing.assert_array_equal(reward, per_env[2])
