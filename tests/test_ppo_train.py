@@ -122,6 +122,12 @@ def test_evaluate_cli_on_the_checkpoint(run, tmp_path, capsys):
     assert data["task"] == "goto_goal" and data["episodes"] == 200 and len(data["raw"]["reward"]) == 200
     row = data["rows"][0]
     assert row["reward_ci"][0] <= row["reward_x100"] <= row["reward_ci"][1]
+    # the failures split into timeouts and early ends, from the episodes themselves
+    reward, length = np.array(data["raw"]["reward"]), np.array(data["raw"]["length"])
+    max_steps = jaxgrid.params_for_task("goto_goal").max_steps
+    assert row["timeout_pct"] == pytest.approx(100 * np.mean((reward == 0) & (length == max_steps)))
+    assert row["success_pct"] + row["timeout_pct"] + row["ended_early_pct"] == pytest.approx(100)
+    assert "timeout %" in printed and "ended early %" in printed
 
 
 @pytest.mark.slow

@@ -111,8 +111,10 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return centre - half, centre + half
 
 
-def summarize(result: dict) -> list[dict]:
-    """One row per subtask type present, then "overall" when there are several."""
+def summarize(result: dict, max_steps: int | None = None) -> list[dict]:
+    """One row per subtask type present, then "overall" when there are several. With `max_steps`, each
+    row also splits its failures into timeouts (the episode ran to `max_steps`) and early ends (a `done`
+    that finished nothing, or a step onto the goal during another subtask): `timeout_pct`, `ended_early_pct`."""
     reward, length = np.asarray(result["reward"], np.float64), np.asarray(result["length"])
     kinds = MISSION_KIND[np.asarray(result["mission_id"])]
     groups = [(KIND_NAMES[k], kinds == k) for k in range(len(KIND_NAMES)) if np.any(kinds == k)]
@@ -132,15 +134,21 @@ def summarize(result: dict) -> list[dict]:
                 mean_length=float(length[mask].mean()),
             )  # fmt: skip
         )
+        if max_steps is not None:
+            timeouts = int(((r <= 0) & (length[mask] >= max_steps)).sum())
+            rows[-1].update(timeout_pct=100 * timeouts / n, ended_early_pct=100 * (n - wins - timeouts) / n)
     return rows
 
 
 def format_table(rows: list[dict], header: str) -> str:
-    lines = [header, f"{'subtask':<12} {'episodes':>8}  {'reward x100 [95% CI]':<22} {'success % [95% CI]':<22} {'length':>6}"]
+    split = all("timeout_pct" in r for r in rows)
+    lines = [header, f"{'subtask':<12} {'episodes':>8}  {'reward x100 [95% CI]':<22} {'success % [95% CI]':<22} {'length':>6}"
+                     + ("  timeout %  ended early %" if split else "")]  # fmt: skip
     for r in rows:
         rew = f"{r['reward_x100']:5.1f} [{r['reward_ci'][0]:5.1f}, {r['reward_ci'][1]:5.1f}]"
         suc = f"{r['success_pct']:5.1f} [{r['success_ci'][0]:5.1f}, {r['success_ci'][1]:5.1f}]"
-        lines.append(f"{r['subtask']:<12} {r['episodes']:>8}  {rew:<22} {suc:<22} {r['mean_length']:6.1f}")
+        failures = f"  {r['timeout_pct']:9.1f}  {r['ended_early_pct']:13.1f}" if split else ""
+        lines.append(f"{r['subtask']:<12} {r['episodes']:>8}  {rew:<22} {suc:<22} {r['mean_length']:6.1f}{failures}")
     return "\n".join(lines)
 
 
@@ -161,7 +169,7 @@ def evaluate(
     layouts = eval_layouts(env_params, eval_keys(task, episodes, seed))
     meta = dict(policy=policy, task=task, episodes=episodes, eval_seed=seed, **source)
     result = run_episodes(executor.policy, executor.params, env_params, layouts, jax.random.key(seed), executor.frames)
-    return dict(meta, rows=summarize(result), raw={k: np.asarray(v).tolist() for k, v in result.items()})
+    return dict(meta, rows=summarize(result, env_params.max_steps), raw={k: np.asarray(v).tolist() for k, v in result.items()})
 
 
 def main(argv=None) -> int:
