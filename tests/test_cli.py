@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 
 import pytest
 
+from jaxgrid.missions import KIND_NAMES
 from train import cli
 from train.distill_config import DistillConfig
 from train.network import NetworkConfig
@@ -44,6 +46,18 @@ def test_no_flags_give_the_defaults_and_given_flags_override():
     assert cfg == PPOConfig(task="pickup", total_steps=1000, num_epochs=2, normalize_advantage=False,
                             room_counts=(1, 2), network=NetworkConfig(hidden=(32, 16)), start_states="s.npz")
     assert cli.given(args, flags)[("network", "hidden")] == (32, 16)
+
+
+def test_subtasks_reweight_task_alls_mix_and_survive_a_saved_config():
+    p, flags = parser_for(PPOConfig)
+    cfg = cli.config_from_flags(PPOConfig, p.parse_args(["--task", "all", "--subtasks", "pickup,pickup,toggle"]), flags)
+    assert cfg.subtasks == ("pickup", "pickup", "toggle") and cfg.env_params().subtasks == cfg.subtasks
+    assert PPOConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg  # config.json keeps it
+    assert PPOConfig(task="all").env_params().subtasks == KIND_NAMES
+    with pytest.raises(ValueError, match="task toggle has its own"):
+        cli.config_from_flags(PPOConfig, p.parse_args(["--task", "toggle", "--subtasks", "pickup"]), flags)
+    with pytest.raises(ValueError, match="unknown subtask kinds"):
+        PPOConfig(task="all", subtasks=("pickup", "jump"))
 
 
 def test_invalid_values_are_the_configs_errors():

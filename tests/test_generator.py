@@ -23,7 +23,7 @@ from jaxgrid.constants import (
     ROOM_MAPS,
     WALL,
 )
-from jaxgrid.missions import GOTO_GOAL, MISSION_KIND, MISSION_TARGET_COLOUR, MISSION_TARGET_TYPE, TOGGLE
+from jaxgrid.missions import GOTO_GOAL, KIND_NAMES, MISSION_KIND, MISSION_TARGET_COLOUR, MISSION_TARGET_TYPE, TOGGLE
 
 CONFIGS = {
     "subtasks": jaxgrid.EnvParams(room_counts=(1, 2, 3, 4)),
@@ -189,3 +189,8 @@ def test_distributions_match_the_original():
     all_states = _generated("subtasks", 2, n)  # the training params over every room count
     kinds = np.bincount(MISSION_KIND[all_states.mission_id], minlength=4) / n
     assert np.all(np.abs(kinds - 0.25) < 0.04)
+    # a kind listed twice is drawn twice as often (PPO's --subtasks weights task all's mix this way)
+    weighted = generated(jaxgrid.EnvParams(subtasks=("pickup", "pickup", "toggle")), 3, 960)
+    kinds = np.bincount(MISSION_KIND[weighted.mission_id], minlength=4) / 960
+    pickup, toggle = KIND_NAMES.index("pickup"), KIND_NAMES.index("toggle")
+    assert abs(kinds[pickup] - 2 / 3) < 0.05 and abs(kinds[toggle] - 1 / 3) < 0.05

@@ -51,6 +51,10 @@ class PPOConfig:
     room_counts: tuple[int, ...] | None = config_field(
         None, "room counts to draw from, e.g. 1 or 2,3,4 (none: the task's)", aliases=("--rooms",)
     )
+    subtasks: tuple[str, ...] | None = config_field(
+        None, "task all only: the subtask kinds drawn uniformly per episode, a kind repeated to weight it, e.g. "
+        "goto_object,toggle,pickup,pickup,goto_goal (none: the four once each)", metavar="KIND[,KIND...]",
+    )  # fmt: skip
     start_states: str | None = config_field(
         None, "also start episodes from the fixed states in this file (train/start_states.py)", metavar="FILE"
     )
@@ -72,6 +76,8 @@ class PPOConfig:
             raise ValueError(f"num_steps must be <= max_steps ({self.env_params().max_steps}), got {self.num_steps}")
         if not 0 < self.pool_refresh <= self.pool_size:
             raise ValueError(f"pool_refresh must be in 1..pool_size ({self.pool_size}), got {self.pool_refresh}")
+        if self.subtasks is not None and self.task != "all":
+            raise ValueError(f"subtasks reweights task all's mix; task {self.task} has its own, got {self.subtasks!r}")
         if not 0.0 < self.start_fraction <= 1.0:
             raise ValueError(f"start_fraction must be in (0, 1], got {self.start_fraction}")
 
@@ -89,6 +95,8 @@ class PPOConfig:
 
     def env_params(self) -> jaxgrid.EnvParams:
         overrides = {} if self.room_counts is None else {"room_counts": tuple(self.room_counts)}
+        if self.subtasks is not None:
+            overrides["subtasks"] = tuple(self.subtasks)
         return jaxgrid.params_for_task(self.task, **overrides)
 
     def replace(self, **changes) -> PPOConfig:
@@ -103,8 +111,9 @@ class PPOConfig:
     def from_dict(cls, d: dict) -> PPOConfig:
         d = dict(d)
         d["network"] = NetworkConfig.from_dict(d["network"]) if "network" in d else NetworkConfig()
-        if d.get("room_counts") is not None:
-            d["room_counts"] = tuple(d["room_counts"])
+        for name in ("room_counts", "subtasks"):  # JSON lists back to tuples
+            if d.get(name) is not None:
+                d[name] = tuple(d[name])
         fields = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in fields})
 
