@@ -16,7 +16,7 @@ import pytest
 from train import checkpoint as ckpt
 from train import evaluate as ev
 from train import ppo
-from train.network import NetworkConfig, init_params, widen_frames
+from train.network import NetworkConfig, init_params, rescale_view, widen_frames
 from train.update_loop import _init_params_from
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -209,3 +209,7 @@ def test_init_from_a_shorter_frame_stack_widens_it_and_nothing_else(tmp_path, st
         _init_params_from(tmp_path / "run", NetworkConfig(frames=2))
     with pytest.raises(ckpt.CheckpointError, match="differs from this run's$"):
         _init_params_from(tmp_path / "run", NetworkConfig(frames=8, hidden=(32, 32)))
+    # another view scale: the first kernel rescaled (and widened), nothing else changed
+    _, unit = _init_params_from(tmp_path / "run", NetworkConfig(frames=8, view_scale="unit"))
+    assert_same_tree(unit, rescale_view(widen_frames(params, 4, 8), "pixel", "unit"))
+    assert_same_tree(unit["actor"], params["actor"])

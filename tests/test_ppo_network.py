@@ -13,7 +13,7 @@ import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.build import build_state
 from train.mission_gru import MissionGRU, chain_tree, prefix_forest, prefix_tree
-from train.network import ActorCritic, NetworkConfig, dummy_obs, init_params, param_count, widen_frames
+from train.network import ActorCritic, NetworkConfig, dummy_obs, init_params, param_count, rescale_view, widen_frames
 
 
 @pytest.fixture(scope="module")
@@ -355,6 +355,28 @@ def older_frames(obs: W.StackedObservation, extra: int, key) -> W.StackedObserva
     image = jax.random.randint(k_img, (b, extra, 7, 7, 3), 0, 11).astype(jnp.uint8)
     direction = jax.nn.one_hot(jax.random.randint(k_dir, (b, extra), 0, 4), 4, dtype=jnp.uint8)
     return obs.replace(image=jnp.concatenate([image, obs.image], 1), direction=jnp.concatenate([direction, obs.direction], 1))
+
+
+def test_a_unit_view_scale_is_the_pixel_network_rescaled_and_steps_faster_on_colour(obs6):
+    small = dict(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
+    pixel_model, params = init_params(jax.random.key(0), NetworkConfig(**small))
+    unit_model, _ = init_params(jax.random.key(0), NetworkConfig(**small, view_scale="unit"))
+    rescaled = rescale_view(params, "pixel", "unit")
+    logits = lambda m: jax.jit(lambda p, o: m.apply({"params": p}, o, method=ActorCritic.logits))  # noqa: E731
+    want = logits(pixel_model)(params, obs6)
+    np.testing.assert_allclose(logits(unit_model)(rescaled, obs6), want, rtol=1e-5, atol=1e-5)
+    assert np.abs(logits(unit_model)(params, obs6) - want).max() > 1e-2  # the scale is used, not ignored
+    assert_same = lambda a, b: chex.assert_trees_all_close(a, b, rtol=1e-6, atol=1e-7)  # noqa: E731
+    assert_same(rescale_view(rescaled, "unit", "pixel"), params)
+    # the same function, and its kernel gradient is the pixel one x (unit scale / pixel scale) per channel:
+    # colour (channel 1 of each frame) 51x, type 25.5x, state 127.5x
+    grad = lambda m, p: jax.grad(lambda q: m.apply({"params": q}, obs6, method=ActorCritic.logits).sum())(p)  # noqa: E731
+    g_pixel = jax.jit(lambda p: grad(pixel_model, p))(params)["image"]["Conv2x2_0"]["kernel"]
+    g_unit = jax.jit(lambda p: grad(unit_model, p))(rescaled)["image"]["Conv2x2_0"]["kernel"]
+    np.testing.assert_allclose(g_unit[:, :, 1::3], g_pixel[:, :, 1::3] * 255 / 5, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(g_unit[:, :, 0::3], g_pixel[:, :, 0::3] * 255 / 10, rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="view_scale must be one of"):
+        NetworkConfig(view_scale="raw")
 
 
 def test_a_widened_frame_stack_acts_as_the_shorter_one_and_can_learn_from_the_older_frames(net, obs6):

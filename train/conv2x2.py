@@ -164,12 +164,13 @@ class Conv2x2(nn.Module):
     columns: `frame_stack_conv2x2`). Input: (B, H, W, C)
     floats, or the integer frame stack (B, F, H, W, C') whose channels are the F x C' (oldest
     frame first), read as its values x `input_scale` (the observation, through
-    `frame_stack_conv2x2`). With `pool`, the output is relu(max_pool_2x2(conv + bias)), the
+    `frame_stack_conv2x2`); `input_scale` is one number or one per input channel (then it
+    multiplies the kernel). With `pool`, the output is relu(max_pool_2x2(conv + bias)), the
     first layer's (`frame_stack_conv_pool` for the frame stack).
     """
 
     features: int
-    input_scale: float = 1.0
+    input_scale: float | tuple[float, ...] = 1.0
     pool: bool = False
 
     @nn.compact
@@ -178,13 +179,18 @@ class Conv2x2(nn.Module):
         b, h, w, c = (x.shape[0], *x.shape[2:4], x.shape[1] * x.shape[4]) if frames else x.shape
         kernel = self.param("kernel", nn.initializers.orthogonal(math.sqrt(2)), (2, 2, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        scale = self.input_scale
+        if isinstance(scale, tuple):  # one scale per input channel: applied to the kernel, whose gradient follows
+            if len(scale) != c:
+                raise ValueError(f"input_scale has {len(scale)} channel scales for {c} input channels")
+            kernel, scale = kernel * jnp.asarray(scale, kernel.dtype)[:, None], 1.0
         if frames:
             if not jnp.issubdtype(x.dtype, jnp.integer):
                 raise TypeError(f"a frame-stack input must be integer (the observation), got {x.dtype}")
             if self.pool:
-                return frame_stack_conv_pool(x, kernel, bias, self.input_scale)
-            return frame_stack_conv2x2(x, kernel, self.input_scale) + bias
-        out = (_row_pairs(x * self.input_scale) @ _band(kernel, w)).reshape(b, h - 1, w - 1, self.features) + bias
+                return frame_stack_conv_pool(x, kernel, bias, scale)
+            return frame_stack_conv2x2(x, kernel, scale) + bias
+        out = (_row_pairs(x * scale) @ _band(kernel, w)).reshape(b, h - 1, w - 1, self.features) + bias
         return nn.relu(max_pool_2x2(out)) if self.pool else out
 
 

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrid import MISSION_TOKENS, NUM_ACTIONS, NUM_MISSIONS
+from jaxgrid.constants import DOOR_LOCKED, NUM_COLOURS, OBJECT_NAMES
 from jaxgrid.missions import VOCAB_SIZE
 from jaxgrid.wrappers import N_FRAMES, StackedObservation
 from train.cli import config_field
@@ -43,6 +44,17 @@ from train.conv2x2 import Conv2x2
 from train.mission_gru import MissionGRU, prefix_forest
 
 ALL_MISSIONS = np.arange(NUM_MISSIONS, dtype=np.int32)
+
+# What the first layer multiplies each cell's (type, colour, state) codes by. "pixel" is the paper's (SB3's image
+# normalisation of the symbolic view), under which two colours differ by 1/255 in the input; "unit" brings each code
+# to [0, 1]. The two are the same function class (a kernel rescaled per channel), trained at different speeds: Adam's
+# steps are in weight units, so a channel scaled 50x larger moves the output 50x faster (docs/RESULTS.md, unpooled_f16's
+# pickup failures). Per channel of one frame.
+VIEW_SCALES = ("pixel", "unit")
+_VIEW_CHANNEL_SCALE = {
+    "pixel": (1 / 255, 1 / 255, 1 / 255),
+    "unit": (1 / (len(OBJECT_NAMES) - 1), 1 / (NUM_COLOURS - 1), 1 / DOOR_LOCKED),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,10 +72,16 @@ class NetworkConfig:
                               "last channels); --no-network-pool keeps its resolution (4x4 x the last channels)")
     frames: int = config_field(N_FRAMES, "frames in the stack the executor sees, its memory (the paper: 4); "
                                "--init-from a shorter stack widens it (`widen_frames`)")
+    view_scale: str = config_field("pixel", "how the first layer scales each cell's integer codes: pixel (the paper's, "
+                                   "every code / 255) or unit (type / 10, colour / 5, state / 2: each to [0, 1]); "
+                                   "--init-from converts between them exactly (`rescale_view`)",
+                                   choices=VIEW_SCALES)  # fmt: skip
 
     def __post_init__(self):
         if self.frames < 1:
             raise ValueError(f"frames must be at least 1, got {self.frames}")
+        if self.view_scale not in VIEW_SCALES:
+            raise ValueError(f"view_scale must be one of {', '.join(VIEW_SCALES)}, got {self.view_scale!r}")
 
     @property
     def image_features(self) -> int:
@@ -103,14 +121,18 @@ class ImageEncoder(nn.Module):
 
     features: tuple[int, int, int]
     pool: bool = True
+    view_scale: str = "pixel"
 
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
+        frames = image.shape[1]
         if not jnp.issubdtype(image.dtype, jnp.integer):  # e.g. a float copy of the observation
             b, f, w, h, c = image.shape
             image = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(b, w, h, f * c)
+        # the paper's one scale, or one per input channel (F x 3, oldest frame first)
+        scale = 1.0 / 255.0 if self.view_scale == "pixel" else _VIEW_CHANNEL_SCALE[self.view_scale] * frames
         # relu and max commute: pooling first applies the relu to a quarter of the values
-        x = Conv2x2(self.features[0], input_scale=1.0 / 255.0, pool=self.pool)(image)
+        x = Conv2x2(self.features[0], input_scale=scale, pool=self.pool)(image)
         if not self.pool:
             x = nn.relu(x)
         x = nn.relu(Conv2x2(self.features[1])(x))
@@ -181,7 +203,7 @@ class ActorCritic(nn.Module):
 
     def setup(self):
         cfg = self.config
-        self.image = ImageEncoder(cfg.conv_features, cfg.pool)
+        self.image = ImageEncoder(cfg.conv_features, cfg.pool, cfg.view_scale)
         self.direction = dense(cfg.direction_features)
         self.embed = nn.Embed(cfg.vocab_size, cfg.embed_dim, embedding_init=nn.initializers.normal(1.0))
         self.gru = MissionGRU(cfg.gru_features)
@@ -275,6 +297,17 @@ def widen_frames(params, from_frames: int, to_frames: int):
     direction = jnp.concatenate([jnp.zeros((added * rows, direction.shape[1]), direction.dtype), direction])
     image = dict(params["image"], Conv2x2_0=dict(params["image"]["Conv2x2_0"], kernel=conv))
     return dict(params, image=image, direction=dict(params["direction"], kernel=direction))
+
+
+def rescale_view(params, from_scale: str, to_scale: str):
+    """Parameters for a `to_scale` network that act exactly as `params` (a `from_scale` one) do: the first
+    convolution's kernel rescaled per input channel, so that kernel x scale is unchanged."""
+    if to_scale == from_scale:
+        return params
+    conv = params["image"]["Conv2x2_0"]["kernel"]  # (2, 2, frames * 3, out)
+    ratio = np.asarray(_VIEW_CHANNEL_SCALE[from_scale]) / np.asarray(_VIEW_CHANNEL_SCALE[to_scale])
+    conv = conv * jnp.asarray(np.tile(ratio, conv.shape[2] // 3), conv.dtype)[:, None]
+    return dict(params, image=dict(params["image"], Conv2x2_0=dict(params["image"]["Conv2x2_0"], kernel=conv)))
 
 
 def param_count(params) -> int:

@@ -26,7 +26,7 @@ import numpy as np
 
 from train import checkpoint as ckpt
 from train import cli, distributed
-from train.network import NetworkConfig, init_params, widen_frames
+from train.network import NetworkConfig, init_params, rescale_view, widen_frames
 from train.ppo_config import HYPER_FIELDS, PPOConfig, read_hparams
 from train.ppo_update import PPOFunctions, Runner, make_mesh, runner_state, with_runner_state
 from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
@@ -116,19 +116,21 @@ def _resume(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, log) -> tuple[
 
 def _init_params_from(path, network: NetworkConfig):
     """(checkpoint, parameters) of `--init-from`: its network must be this run's, or this run's with a
-    shorter frame stack (widened with zero weights on the added frames: it starts acting as it did)."""
+    shorter frame stack (widened with zero weights on the added frames) or another `view_scale` (its first
+    kernel rescaled): either way it starts acting as it did."""
     peek = ckpt.load(path)
     try:
         source_network = NetworkConfig.from_dict(peek.config["network"])
     except (KeyError, TypeError, ValueError) as e:
         raise ckpt.CheckpointError(f"--init-from {peek.path}: unreadable network config ({e})") from None
     narrower = source_network.frames > network.frames
-    if narrower or dataclasses.replace(source_network, frames=network.frames) != network:
+    if narrower or dataclasses.replace(source_network, frames=network.frames, view_scale=network.view_scale) != network:
         why = f" (frames {source_network.frames}, this run {network.frames}: a stack can only be widened)" if narrower else ""
         raise ckpt.CheckpointError(f"--init-from {peek.path}: its network config differs from this run's{why}")
     like = jax.eval_shape(lambda k: init_params(k, source_network)[1], jax.random.key(0))
     source = ckpt.load(peek.path, params_like=like)
-    return source, widen_frames(source.params, source_network.frames, network.frames)
+    params = widen_frames(source.params, source_network.frames, network.frames)
+    return source, rescale_view(params, source_network.view_scale, network.view_scale)
 
 
 def _start(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, resume: bool, init_from, log):
