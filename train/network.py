@@ -304,9 +304,9 @@ def rescale_view(params, from_scale: str, to_scale: str):
     convolution's kernel rescaled per input channel, so that kernel x scale is unchanged."""
     if to_scale == from_scale:
         return params
-    conv = params["image"]["Conv2x2_0"]["kernel"]  # (2, 2, frames * 3, out)
-    ratio = np.asarray(_VIEW_CHANNEL_SCALE[from_scale]) / np.asarray(_VIEW_CHANNEL_SCALE[to_scale])
-    conv = conv * jnp.asarray(np.tile(ratio, conv.shape[2] // 3), conv.dtype)[:, None]
+    conv = params["image"]["Conv2x2_0"]["kernel"]  # (2, 2, frames * 3, out), frame-major
+    ratio = np.asarray(_VIEW_CHANNEL_SCALE[from_scale]) / np.asarray(_VIEW_CHANNEL_SCALE[to_scale])  # per channel
+    conv = conv * jnp.asarray(np.tile(ratio, conv.shape[2] // ratio.size), conv.dtype)[:, None]
     return dict(params, image=dict(params["image"], Conv2x2_0=dict(params["image"]["Conv2x2_0"], kernel=conv)))
 
 
