@@ -9,8 +9,9 @@ Every row plays the same fixed-seed complex episodes (2-4 rooms, doors locked wi
 boxed with p=0.5: `jaxgrid.params_for_task("complex")`, keys from `train/evaluate.py`'s eval
 seed; episode i is the same whatever --episodes is). A row is a planner x an executor under the
 hierarchical loop of `train/hierarchy.py` (plan once per episode, `done` switches subtask,
-replan on the current scene when the plan runs out, 121 steps for everything), or the
-end-to-end `complex` executor alone on the mission (the paper's "No Language Model").
+replan on the current scene when the plan runs out, 121 steps for everything), or an executor
+trained on the complex mission itself (its checkpoint's task: `complex`, `complex_unpooled_f16`)
+alone on the mission, end to end (the paper's "No Language Model").
 
 Planners: `free`, `grammar`, `verified` (the embedded SmolLM2 GGUF with its committed LoRA adapter
 through planner/llama.py, under a grammar that only spells, `--grammar-steps present`; `--adapter none`
@@ -28,7 +29,8 @@ missions (train/plan_states.py); `plan_tuned_f16` is it with a 16-frame stack (a
 on subtask worlds and hand-overs alike, `unpooled_f16` a network without the first layer's pool
 (`NetworkConfig.pool`), 16 frames, from oracle imitation and the same fine-tuning. The default rows are the paper's
 table and its ceilings, plus ours: {verified, symbolic} x {all, distilled, moe, plan_tuned, plan_tuned_f16,
-generalist_f8, generalist_f16, unpooled_f16, oracle}, and complex end-to-end.
+generalist_f8, generalist_f16, unpooled_f16, oracle}, and complex and complex_unpooled_f16 end to end
+(`complex_unpooled_f16` is unpooled_f16's recipe with complex missions in place of subtasks: the fair baseline).
 
 Output: Table 10 (mean reward x 100 and success rate with 95% intervals, the paper's numbers
 beside), Table 11 (the first 10 episodes), failure attribution per row (invalid plan,
@@ -77,7 +79,7 @@ from train.hierarchy import LoopConfig, run_hierarchical  # noqa: E402
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")
 CHECKPOINTS = ("all", "distilled", "moe", "plan_tuned", "plan_tuned_f16", "generalist_f8", "generalist_f16", "unpooled_f16",
-               "complex")
+               "complex", "complex_unpooled_f16")
 EXECUTORS = (*CHECKPOINTS, *EXPERTS)
 CHECKPOINT_DEFAULTS = {name: f"checkpoints/{name}" for name in CHECKPOINTS}
 DEFAULT_PLANNERS = "verified,symbolic"
@@ -177,7 +179,7 @@ def parse_planners(text: str, models: list[str]) -> list[PlannerSpec]:
 
 def row_label(planner: PlannerSpec | None, executor: str) -> str:
     if planner is None:
-        return "complex end-to-end"
+        return f"{executor} end-to-end"
     return f"{planner.label} + {executor}"
 
 
@@ -347,10 +349,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def plan_rows(planners: list[PlannerSpec], executors: dict) -> list[Row]:
+def end_to_end(meta: dict | str) -> bool:
+    """An executor trained on the complex mission itself (`trained_task` in its metadata) plays it without a planner."""
+    return isinstance(meta, dict) and meta.get("trained_task") == TASK
+
+
+def plan_rows(planners: list[PlannerSpec], loaded: dict) -> list[Row]:
+    """Each executor under every planner, or alone on the mission when it was trained end to end; an executor that did
+    not load keeps its rows (skipped with its reason), end to end when its name is `complex`."""
     rows = []
-    for name in executors:
-        if name == "complex":
+    for name, (executor, meta) in loaded.items():
+        if end_to_end(meta) or (executor is None and name == TASK):
             rows.append(Row(None, name, row_label(None, name)))
             continue
         rows += [Row(spec, name, row_label(spec, name)) for spec in planners]
@@ -367,7 +376,6 @@ def main(argv=None) -> int:
     except UsageError as err:
         print(f"benchmarks/hierarchical.py: error: {err}", file=sys.stderr)
         return 2
-    rows = plan_rows(specs, executors)
     print(f"# hierarchical benchmark on {platform.node()} ({os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}), "
           f"jax {jax.__version__} {jax.default_backend()}; {cfg.episodes} episodes, eval seed {cfg.seed}", flush=True)  # fmt: skip
 
@@ -375,6 +383,7 @@ def main(argv=None) -> int:
     for name, (executor, meta) in loaded.items():
         if executor is None:
             print(f"# executor {name}: {meta}", flush=True)
+    rows = plan_rows(specs, loaded)
     needed = {row.planner for row in rows if row.planner is not None and loaded[row.executor][0] is not None}
     planners = make_planners([s for s in specs if s in needed], cfg)
     for spec, planner in planners.items():

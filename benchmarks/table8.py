@@ -54,6 +54,9 @@ MODELS = {
     "generalist_f8": ("Distilled widened to 8 frames + PPO on subtasks and hand-overs (ours)", "all", {}),
     "generalist_f16": ("Distilled widened to 16 frames + PPO on subtasks and hand-overs (ours)", "all", {}),
     "unpooled_f16": ("No first-layer pool, 16 frames: oracle imitation + PPO on subtasks and hand-overs (ours)", "all", {}),
+    # end to end: trained on the complex mission itself, scored on it alone (the paper's "No LM" row of Table 10)
+    "complex": ("End-to-end PPO on complex missions (ft from All)", "complex", dict(complex=43)),
+    "complex_unpooled_f16": ("unpooled_f16's recipe on complex missions, end to end (ours)", "complex", {}),
 }
 RESULTS = ROOT / "docs" / "RESULTS.md"
 RESULTS_MARKERS = ("<!-- table8:start -->", "<!-- table8:end -->")
@@ -64,6 +67,11 @@ CKPT_MARKERS = ("<!-- checkpoints:start -->", "<!-- checkpoints:end -->")
 def overall(rows: list[dict]) -> dict:
     """The row that scores the whole evaluation: "overall" for a mix, else the single subtask."""
     return next((r for r in rows if r["subtask"] == "overall"), rows[0])
+
+
+def scored_tasks(name: str) -> tuple[str, ...]:
+    """The tasks a model is evaluated on: the complex mission alone for an end-to-end model, else every column."""
+    return ("complex",) if MODELS.get(name, (None, None))[1] == "complex" else COLUMNS
 
 
 def evaluate_cell(policy: str, task: str, episodes: int, checkpoint=None) -> dict:
@@ -78,8 +86,8 @@ def evaluate_cell(policy: str, task: str, episodes: int, checkpoint=None) -> dic
 
 
 def merge_records(kept: list[dict], new: list[dict]) -> list[dict]:
-    """`kept` cells with `new` ones added: the oracle first, then models in `MODELS` order (complex last)."""
-    order = ["oracle", *MODELS, "complex"]
+    """`kept` cells with `new` ones added: the oracle first, then models in `MODELS` order (end to end last)."""
+    order = ["oracle", *MODELS]
     merged = kept + new
     return sorted(merged, key=lambda r: order.index(r["model"]) if r["model"] in order else len(order))
 
@@ -100,11 +108,11 @@ def run(names: list[str], episodes: int, log=print, oracle: bool = True) -> tupl
             skipped.append(name)
             continue
         label, _, paper = MODELS.get(name, (name, None, {}))
-        tasks = ("complex",) if name == "complex" else COLUMNS
+        tasks = scored_tasks(name)
         for task in tasks:
             t0 = time.perf_counter()
             cell = evaluate_cell("model", task, episodes, path)
-            paper_value = 43 if name == "complex" else paper.get(task)
+            paper_value = paper.get(task)
             records.append(
                 dict(model=name, label=label, paper_reward_x100=paper_value,
                      trained_env_steps=int(restored.meta["env_steps"]), **cell)  # fmt: skip
@@ -140,9 +148,9 @@ def checkpoints_markdown(records: list[dict], episodes: int) -> str:
         "| checkpoint | command | env steps | wall time | task | reward x100 [95% CI] | success % [95% CI] | paper | oracle |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in [m for m in MODELS if _cell(records, m, COLUMNS[0])] + (["complex"] if _cell(records, "complex", "complex") else []):
+    for name in [m for m in MODELS if _cell(records, m, scored_tasks(m)[0])]:
         restored = ckpt.load(CHECKPOINTS / name)
-        task = "complex" if name == "complex" else MODELS[name][1]
+        task = MODELS[name][1]
         r, o = _cell(records, name, task), _cell(records, "oracle", task)
         command = restored.meta.get("command", "(not recorded)")
         wall = restored.meta.get("total_wall_s", restored.meta.get("wall_s"))
@@ -168,7 +176,7 @@ def replace_between(path: Path, markers: tuple[str, str], body: str):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="benchmarks/table8.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=1000)
-    p.add_argument("--models", default=",".join(list(MODELS) + ["complex"]), help="comma list of checkpoints/ names")
+    p.add_argument("--models", default=",".join(MODELS), help="comma list of checkpoints/ names")
     p.add_argument("--json", default=None, metavar="PATH", help="write one record per (model, task) cell")
     p.add_argument("--write-docs", "--write-readme", dest="write_docs", action="store_true",
                    help="replace the tables in docs/RESULTS.md and checkpoints/README.md and their records in "
@@ -179,9 +187,9 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     args.write_docs = args.write_docs or args.update
     names = [n for n in args.models.split(",") if n]
-    unknown = [n for n in names if n not in MODELS and n != "complex"]
+    unknown = [n for n in names if n not in MODELS]
     if unknown:
-        p.error(f"unknown model(s) {', '.join(unknown)}; choose from {', '.join(list(MODELS) + ['complex'])}")
+        p.error(f"unknown model(s) {', '.join(unknown)}; choose from {', '.join(MODELS)}")
     if args.write_docs and args.episodes != 1000:
         p.error("--write-docs publishes 1000-episode numbers only")
     kept = []

@@ -298,6 +298,18 @@ def test_end_to_end_mode_is_the_training_semantics_of_evaluate():
 # --- the benchmark script -----------------------------------------------------------------------
 
 
+def test_rows_end_to_end_by_trained_task():
+    """A checkpoint trained on the complex mission plays it alone, whatever its name; the others get every planner."""
+    specs = [bench.PlannerSpec("symbolic"), bench.PlannerSpec("verified")]
+    loaded = {"oracle": (object(), dict(checkpoint=None)), "all": (object(), dict(trained_task="all")),
+              "mine": (object(), dict(trained_task="complex")), "complex": (None, "skipped: no checkpoint")}  # fmt: skip
+    rows = bench.plan_rows(specs, loaded)
+    alone = {row.executor: row.label for row in rows if row.planner is None}
+    assert alone == {"mine": "mine end-to-end", "complex": "complex end-to-end"}
+    assert sorted((row.executor, row.planner.mode) for row in rows if row.planner) == [
+        ("all", "symbolic"), ("all", "verified"), ("oracle", "symbolic"), ("oracle", "verified")]
+
+
 @pytest.mark.slow
 def test_benchmark_end_to_end(tmp_path, capsys):
     planners = "symbolic"

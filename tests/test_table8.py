@@ -22,7 +22,7 @@ def test_merge_keeps_the_published_cells_and_orders_rows_like_models():
     new = rows_of("moe", 76) + rows_of("all", 71)  # --models moe,all: their old cells are dropped from kept
     merged = table8.merge_records([r for r in kept if r["model"] != "all"], new)
     models = [r["model"] for r in merged]
-    assert models == sorted(models, key=["oracle", *table8.MODELS, "complex"].index)
+    assert models == sorted(models, key=["oracle", *table8.MODELS].index)
     assert [r["mean_reward_x100"] for r in merged if r["model"] == "all"] == [71, 72, 73, 74, 75]
     table = table8.table8_markdown(merged, 1000)
     assert table.index("| moe |") > table.index("| distilled |")  # MODELS order: moe after distilled
@@ -41,3 +41,12 @@ def test_unknown_model_is_a_usage_error(capsys):
     with pytest.raises(SystemExit) as exit_info:
         table8.main(["--models", "nope"])
     assert exit_info.value.code == 2 and "unknown model(s) nope" in capsys.readouterr().err
+
+
+def test_end_to_end_models_are_scored_on_complex_missions_alone():
+    assert table8.scored_tasks("complex") == table8.scored_tasks("complex_unpooled_f16") == ("complex",)
+    assert table8.scored_tasks("unpooled_f16") == table8.scored_tasks("all") == table8.COLUMNS
+    merged = table8.merge_records(rows_of("oracle", 90), [cell("complex_unpooled_f16", "complex", 80)] + rows_of("all", 70))
+    assert [r["model"] for r in merged][-1] == "complex_unpooled_f16"  # end-to-end rows after the subtask executors
+    table = table8.table8_markdown(merged, 1000)
+    assert "| all |" in table and "complex_unpooled_f16" not in table  # Table 8's columns are the subtasks
