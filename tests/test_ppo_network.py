@@ -13,7 +13,7 @@ import jaxgrid
 from jaxgrid import wrappers as W
 from jaxgrid.build import build_state
 from train.mission_gru import MissionGRU, chain_tree, prefix_forest, prefix_tree
-from train.network import ActorCritic, NetworkConfig, dummy_obs, init_params, param_count, rescale_view, widen_frames
+from train.network import ActorCritic, NetworkConfig, dummy_obs, encode_view, init_params, param_count, rescale_view, widen_frames
 
 
 @pytest.fixture(scope="module")
@@ -377,6 +377,33 @@ def test_a_unit_view_scale_is_the_pixel_network_rescaled_and_steps_faster_on_col
     np.testing.assert_allclose(g_unit[:, :, 0::3], g_pixel[:, :, 0::3] * 255 / 10, rtol=1e-4, atol=1e-6)
     with pytest.raises(ValueError, match="view_scale must be one of"):
         NetworkConfig(view_scale="raw")
+
+
+def test_a_colour_onehot_view_is_the_pixel_network_converted_and_reads_colours_as_categories(obs6):
+    small = dict(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
+    pixel_model, params = init_params(jax.random.key(0), NetworkConfig(**small))
+    onehot_model, fresh = init_params(jax.random.key(0), NetworkConfig(**small, view_scale="colour-onehot"))
+    assert fresh["image"]["Conv2x2_0"]["kernel"].shape == (2, 2, 4 * 8, 4)  # 4 frames x (type, 6 colours, state)
+    encoded = encode_view(obs6.image, "colour-onehot")
+    assert encoded.dtype == jnp.uint8 and encoded.shape == obs6.image.shape[:-1] + (8,)
+    np.testing.assert_array_equal(encoded[..., 1:7].argmax(-1), obs6.image[..., 1])
+    np.testing.assert_array_equal(encoded[..., 1:7].sum(-1), 1)
+    np.testing.assert_array_equal(encoded[..., [0, 7]], obs6.image[..., [0, 2]])
+    logits = lambda m: jax.jit(lambda p, o: m.apply({"params": p}, o, method=ActorCritic.logits))  # noqa: E731
+    want = logits(pixel_model)(params, obs6)
+    for via in ("pixel", "unit"):  # exact from either scale
+        converted = rescale_view(rescale_view(params, "pixel", via), via, "colour-onehot")
+        np.testing.assert_allclose(logits(onehot_model)(converted, obs6), want, rtol=1e-5, atol=1e-5)
+    # a colour's weight is free of the others': a network that only sees red (colour 0) in channel 1
+    kernel = np.zeros((2, 2, 32, 4), np.float32)
+    kernel[:, :, 1::8] = 1.0
+    red = dict(fresh, image=dict(fresh["image"], Conv2x2_0=dict(fresh["image"]["Conv2x2_0"], kernel=kernel)))
+    hidden = jax.jit(lambda p, x: onehot_model.apply({"params": p}, x, method=lambda m, x: m.image(x)))
+    no_red = obs6.image.at[..., 1].set(jnp.where(obs6.image[..., 1] == 0, 1, obs6.image[..., 1]))
+    assert np.abs(hidden(red, obs6.image) - hidden(red, no_red)).max() > 0.1
+    np.testing.assert_array_equal(hidden(red, no_red), hidden(red, no_red.at[..., 1].set(5)))  # other colours: alike
+    with pytest.raises(ValueError, match="cannot be converted"):
+        rescale_view(fresh, "colour-onehot", "pixel")
 
 
 def test_a_widened_frame_stack_acts_as_the_shorter_one_and_can_learn_from_the_older_frames(net, obs6):

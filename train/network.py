@@ -49,12 +49,24 @@ ALL_MISSIONS = np.arange(NUM_MISSIONS, dtype=np.int32)
 # normalisation of the symbolic view), under which two colours differ by 1/255 in the input; "unit" brings each code
 # to [0, 1]. The two are the same function class (a kernel rescaled per channel), trained at different speeds: Adam's
 # steps are in weight units, so a channel scaled 50x larger moves the output 50x faster (docs/RESULTS.md, unpooled_f16's
-# pickup failures). Per channel of one frame.
-VIEW_SCALES = ("pixel", "unit")
+# pickup failures). "colour-onehot" reads the colour as a one-hot over the 6 colours (type and state as "unit"): a
+# colour code is a category, and telling one colour from its neighbours in a scalar code takes two units of a relu
+# layer, where a one-hot makes "is it red" one weight. Per channel of one frame (after `encode_view`).
+VIEW_SCALES = ("pixel", "unit", "colour-onehot")
 _VIEW_CHANNEL_SCALE = {
     "pixel": (1 / 255, 1 / 255, 1 / 255),
     "unit": (1 / (len(OBJECT_NAMES) - 1), 1 / (NUM_COLOURS - 1), 1 / DOOR_LOCKED),
+    "colour-onehot": (1 / (len(OBJECT_NAMES) - 1), *(1.0,) * NUM_COLOURS, 1 / DOOR_LOCKED),
 }
+
+
+def encode_view(image: jax.Array, view_scale: str) -> jax.Array:
+    """The frame stack (..., 3) as the first layer reads it: as it is, or (..., 2 + 6) with the colour one-hot
+    (type, red, green, blue, purple, yellow, grey, state) for "colour-onehot"; the dtype is kept (uint8 stays uint8)."""
+    if view_scale != "colour-onehot":
+        return image
+    colour = image[..., 1:2] == jnp.arange(NUM_COLOURS, dtype=image.dtype)
+    return jnp.concatenate([image[..., :1], colour.astype(image.dtype), image[..., 2:]], axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,9 +84,10 @@ class NetworkConfig:
                               "last channels); --no-network-pool keeps its resolution (4x4 x the last channels)")
     frames: int = config_field(N_FRAMES, "frames in the stack the executor sees, its memory (the paper: 4); "
                                "--init-from a shorter stack widens it (`widen_frames`)")
-    view_scale: str = config_field("pixel", "how the first layer scales each cell's integer codes: pixel (the paper's, "
-                                   "every code / 255) or unit (type / 10, colour / 5, state / 2: each to [0, 1]); "
-                                   "--init-from converts between them exactly (`rescale_view`)",
+    view_scale: str = config_field("pixel", "how the first layer reads each cell's integer codes: pixel (the paper's, "
+                                   "every code / 255), unit (type / 10, colour / 5, state / 2: each to [0, 1]) or "
+                                   "colour-onehot (unit, with the colour one-hot); --init-from converts exactly "
+                                   "(`rescale_view`; from colour-onehot to nothing else)",
                                    choices=VIEW_SCALES)  # fmt: skip
 
     def __post_init__(self):
@@ -117,7 +130,8 @@ def dense(features: int, name: str | None = None) -> nn.Dense:
 
 
 class ImageEncoder(nn.Module):
-    """(B, frames, 7, 7, 3) uint8 -> (B, image features); frames x channels become the input channels, oldest first."""
+    """(B, frames, 7, 7, 3) uint8 -> (B, image features); frames x channels (after `encode_view`) become the input
+    channels, oldest first."""
 
     features: tuple[int, int, int]
     pool: bool = True
@@ -126,10 +140,11 @@ class ImageEncoder(nn.Module):
     @nn.compact
     def __call__(self, image: jax.Array) -> jax.Array:
         frames = image.shape[1]
+        image = encode_view(image, self.view_scale)
         if not jnp.issubdtype(image.dtype, jnp.integer):  # e.g. a float copy of the observation
             b, f, w, h, c = image.shape
             image = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(b, w, h, f * c)
-        # the paper's one scale, or one per input channel (F x 3, oldest frame first)
+        # the paper's one scale, or one per input channel (F x the encoding's channels, oldest frame first)
         scale = 1.0 / 255.0 if self.view_scale == "pixel" else _VIEW_CHANNEL_SCALE[self.view_scale] * frames
         # relu and max commute: pooling first applies the relu to a quarter of the values
         x = Conv2x2(self.features[0], input_scale=scale, pool=self.pool)(image)
@@ -301,12 +316,25 @@ def widen_frames(params, from_frames: int, to_frames: int):
 
 def rescale_view(params, from_scale: str, to_scale: str):
     """Parameters for a `to_scale` network that act exactly as `params` (a `from_scale` one) do: the first
-    convolution's kernel rescaled per input channel, so that kernel x scale is unchanged."""
+    convolution's kernel rescaled per input channel, so that kernel x scale is unchanged. To "colour-onehot", the
+    colour row w (read as w x code x scale) becomes one row per colour k, w x k x scale (what colour k contributed);
+    from it, no exact conversion exists (a one-hot's weights need not be linear in the code), so that is an error."""
     if to_scale == from_scale:
         return params
+    if from_scale == "colour-onehot":
+        raise ValueError("a colour-onehot network cannot be converted to another view scale")
     conv = params["image"]["Conv2x2_0"]["kernel"]  # (2, 2, frames * 3, out), frame-major
-    ratio = np.asarray(_VIEW_CHANNEL_SCALE[from_scale]) / np.asarray(_VIEW_CHANNEL_SCALE[to_scale])  # per channel
-    conv = conv * jnp.asarray(np.tile(ratio, conv.shape[2] // ratio.size), conv.dtype)[:, None]
+    per_frame = len(_VIEW_CHANNEL_SCALE[from_scale])
+    frames = conv.reshape(2, 2, conv.shape[2] // per_frame, per_frame, conv.shape[3])  # (.., frame, channel, out)
+    scale = np.asarray(_VIEW_CHANNEL_SCALE[from_scale], np.float32)[:, None]
+    if to_scale == "colour-onehot":  # rows (type, colour, state) -> (type, colour k = 0..5, state)
+        to = _VIEW_CHANNEL_SCALE[to_scale]
+        kind, colour, state = (frames[..., i, :] * float(scale[i, 0]) for i in range(3))  # weight x scale: per unit code
+        rows = [kind / to[0], *(colour * float(k) for k in range(NUM_COLOURS)), state / to[-1]]
+        out = jnp.stack(rows, axis=3)
+    else:
+        out = frames * jnp.asarray(scale / np.asarray(_VIEW_CHANNEL_SCALE[to_scale], np.float32)[:, None], conv.dtype)
+    conv = out.reshape(2, 2, -1, conv.shape[3]).astype(conv.dtype)
     return dict(params, image=dict(params["image"], Conv2x2_0=dict(params["image"]["Conv2x2_0"], kernel=conv)))
 
 
