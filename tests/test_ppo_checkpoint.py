@@ -213,3 +213,9 @@ def test_init_from_a_shorter_frame_stack_widens_it_and_nothing_else(tmp_path, st
     _, unit = _init_params_from(tmp_path / "run", NetworkConfig(frames=8, view_scale="unit"))
     assert_same_tree(unit, rescale_view(widen_frames(params, 4, 8), "pixel", "unit"))
     assert_same_tree(unit["actor"], params["actor"])
+    _, onehot = _init_params_from(tmp_path / "run", NetworkConfig(frames=8, view_scale="colour-onehot"))
+    assert_same_tree(onehot, rescale_view(widen_frames(params, 4, 8), "pixel", "colour-onehot"))
+    assert onehot["image"]["Conv2x2_0"]["kernel"].shape[2] == 8 * 8  # (type, 6 colours, state) per frame
+    ckpt.save(tmp_path / "onehot" / "ckpt", 1, onehot, dict(network=NetworkConfig(frames=8, view_scale="colour-onehot").to_dict()), {})
+    with pytest.raises(ckpt.CheckpointError, match="cannot be converted"):
+        _init_params_from(tmp_path / "onehot", NetworkConfig(frames=8))

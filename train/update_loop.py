@@ -130,7 +130,10 @@ def _init_params_from(path, network: NetworkConfig):
     like = jax.eval_shape(lambda k: init_params(k, source_network)[1], jax.random.key(0))
     source = ckpt.load(peek.path, params_like=like)
     params = widen_frames(source.params, source_network.frames, network.frames)
-    return source, rescale_view(params, source_network.view_scale, network.view_scale)
+    try:
+        return source, rescale_view(params, source_network.view_scale, network.view_scale)
+    except ValueError as e:  # e.g. from colour-onehot, which has no exact conversion
+        raise ckpt.CheckpointError(f"--init-from {peek.path}: {e}") from None
 
 
 def _start(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, resume: bool, init_from, log):
