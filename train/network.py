@@ -323,17 +323,15 @@ def rescale_view(params, from_scale: str, to_scale: str):
         return params
     if from_scale == "colour-onehot":
         raise ValueError("a colour-onehot network cannot be converted to another view scale")
+    src, dst = _VIEW_CHANNEL_SCALE[from_scale], _VIEW_CHANNEL_SCALE[to_scale]
     conv = params["image"]["Conv2x2_0"]["kernel"]  # (2, 2, frames * 3, out), frame-major
-    per_frame = len(_VIEW_CHANNEL_SCALE[from_scale])
-    frames = conv.reshape(2, 2, conv.shape[2] // per_frame, per_frame, conv.shape[3])  # (.., frame, channel, out)
-    scale = np.asarray(_VIEW_CHANNEL_SCALE[from_scale], np.float32)[:, None]
+    frames = conv.reshape(2, 2, -1, len(src), conv.shape[3])  # (.., frame, channel, out)
+    kind, colour, state = (frames[..., i, :] * src[i] for i in range(3))  # what one unit of each code adds
     if to_scale == "colour-onehot":  # rows (type, colour, state) -> (type, colour k = 0..5, state)
-        to = _VIEW_CHANNEL_SCALE[to_scale]
-        kind, colour, state = (frames[..., i, :] * float(scale[i, 0]) for i in range(3))  # weight x scale: per unit code
-        rows = [kind / to[0], *(colour * float(k) for k in range(NUM_COLOURS)), state / to[-1]]
-        out = jnp.stack(rows, axis=3)
+        rows = [kind / dst[0], *(colour * k for k in range(NUM_COLOURS)), state / dst[-1]]
     else:
-        out = frames * jnp.asarray(scale / np.asarray(_VIEW_CHANNEL_SCALE[to_scale], np.float32)[:, None], conv.dtype)
+        rows = [kind / dst[0], colour / dst[1], state / dst[2]]
+    out = jnp.stack(rows, axis=3)
     conv = out.reshape(2, 2, -1, conv.shape[3]).astype(conv.dtype)
     return dict(params, image=dict(params["image"], Conv2x2_0=dict(params["image"]["Conv2x2_0"], kernel=conv)))
 
