@@ -1,5 +1,6 @@
 """The mission GRU's recurrence with its runs of identity levels scanned (the default) against every level
-unrolled: compile and run time of its value and gradient over the whole mission table, side by side.
+unrolled, and against every mission its own chain, one scanned step (`NetworkConfig.mission_gru="scan"`): compile
+and run time of its value and gradient over the whole mission table, side by side.
 
     python benchmarks/gru_scan.py                      # GRU widths 8 (the tests') and 128 (the paper's)
     XLA_FLAGS=--xla_backend_optimization_level=0 python benchmarks/gru_scan.py --json gru.json   # as the tests compile
@@ -38,22 +39,27 @@ def _compiled(forest, min_scanned_run: int, args):
     return compiled, time.perf_counter() - t0
 
 
-def measure(width: int, rounds: int, calls: int) -> list[dict]:
-    forest = prefix_forest(jaxgrid.MISSION_TOKENS)
+def _args(forest, width: int):
     k = jax.random.split(jax.random.key(0), 4)
-    args = (
+    return (
         jax.random.normal(k[0], (width, 3 * width)) / width**0.5,
         jax.random.normal(k[1], (3 * width,)) * 0.1,
         jax.random.normal(k[2], (1, forest.offsets[-1], 3 * width)),
         jax.random.normal(k[3], (1, forest.leaf.shape[1], width)),
     )
-    variants = {"scanned": MIN_SCANNED_RUN, "unrolled": UNROLLED}
+
+
+def measure(width: int, rounds: int, calls: int) -> list[dict]:
+    forest = prefix_forest(jaxgrid.MISSION_TOKENS)
+    chains = prefix_forest(jaxgrid.MISSION_TOKENS, shared=False)
+    variants = {"scanned": (forest, MIN_SCANNED_RUN), "unrolled": (forest, UNROLLED), "chains": (chains, MIN_SCANNED_RUN)}
     compile_s = {v: [] for v in variants}
     call_s = {v: [] for v in variants}
     for _ in range(rounds):
-        for name, run in variants.items():
+        for name, (f, run) in variants.items():
             jax.clear_caches()
-            compiled, seconds = _compiled(forest, run, args)
+            args = _args(f, width)
+            compiled, seconds = _compiled(f, run, args)
             compile_s[name].append(seconds)
             jax.block_until_ready(compiled(*args[:3]))
             t0 = time.perf_counter()
@@ -84,8 +90,8 @@ def main(argv=None) -> int:
         print(f"error: --widths takes integers like 8,128, got {args.widths!r}", file=sys.stderr)
         return 2
     rows = [r for w in widths for r in measure(w, args.rounds, args.calls)]
-    print(f"mission GRU value and gradient over the {jaxgrid.NUM_MISSIONS} missions' prefix forest; "
-          f"medians of {args.rounds} rounds")  # fmt: skip
+    print(f"mission GRU value and gradient over the {jaxgrid.NUM_MISSIONS} missions (scanned, unrolled: their prefix "
+          f"forest; chains: each its own sequence); medians of {args.rounds} rounds")  # fmt: skip
     print(f"{'width':>5} {'recurrence':<10} {'compile s':>9} {'x unrolled':>10} {'call ms':>8} {'x unrolled':>10}")
     for r in rows:
         print(f"{r['gru_features']:>5} {r['recurrence']:<10} {r['compile_s']:>9.2f} {r['compile_x_unrolled']:>10.2f} "

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_nets import TINY_NET
 
 from jaxgrid.missions import KIND_NAMES
 from train import checkpoint as ckpt
@@ -30,7 +31,6 @@ from train import distill as D
 from train.executors import load_model
 from train.network import ActorCritic, NetworkConfig, init_params
 
-TINY_NET = NetworkConfig(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
 CFG = D.DistillConfig(episodes=8, num_envs=8, epochs=2, batch_size=64, heldout=0.1, seed=3)
 HEAD_SCALE = 8.0  # logits x 8: a peaked policy (a random head alone is close to uniform)
 

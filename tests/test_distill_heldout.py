@@ -15,6 +15,7 @@ import csv
 import jax
 import numpy as np
 import pytest
+from tiny_nets import TINY_NET
 
 from jaxgrid import wrappers as W
 from jaxgrid.missions import MISSION_TOKENS, NUM_MISSIONS
@@ -22,7 +23,6 @@ from train import distill as D
 from train.executors import load_model
 from train.network import NetworkConfig, init_params
 
-TINY_NET = NetworkConfig(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
 
 
 def synthetic_dataset(lengths, probs: np.ndarray | None = None, seed: int = 0, shuffle: bool = False) -> D.Dataset:

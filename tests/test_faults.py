@@ -20,6 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from tiny_nets import TINY_NET_FLAGS
 
 from planner import __main__ as planner_cli
 from planner.base import PlanResult
@@ -280,12 +281,10 @@ def test_planner_does_not_echo_a_huge_mission_line(monkeypatch, capsys):
 
 # --- a real run killed at a random point -----------------------------------------------------
 
-TINY_NET = ["--network-conv-features", "4,4,4", "--network-direction-features", "4", "--network-embed-dim", "4",
-            "--network-gru-features", "8", "--network-hidden", "16"]  # fmt: skip
 KILL_UPDATES = 10
 KILL_ARGS = ["--task", "toggle", "--rooms", "1", "--num-envs", "64", "--num-steps", "8", "--num-minibatches", "2",
              "--pool-size", "128", "--pool-refresh", "16", "--seed", "5", "--steps", str(KILL_UPDATES * 64 * 8),
-             "--updates-per-call", "1", "--ckpt-minutes", "0", "--log-seconds", "0", *TINY_NET]  # fmt: skip
+             "--updates-per-call", "1", "--ckpt-minutes", "0", "--log-seconds", "0", *TINY_NET_FLAGS]  # fmt: skip
 TIMED_COLUMNS = {"wall_s", "steps_per_s"}  # the host's timings differ between runs
 
 

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_nets import FAST_NET
 
 from jaxgrid.observation import target_in_frames
 from train import checkpoint as ckpt
@@ -19,7 +20,7 @@ from train.oracle import optimal_actions, oracle_action
 
 TINY = imitate.ImitateConfig(task="goto_goal", room_counts=(1,), total_steps=24 * 64 * 8, num_envs=64, num_steps=8,
                              num_epochs=16, num_minibatches=2, pool_size=64, pool_refresh=32, oracle_prob=0.5,
-                             oracle_decay=0.5, lr_init=3e-3, lr_final=1e-3)  # fmt: skip
+                             oracle_decay=0.5, lr_init=3e-3, lr_final=1e-3, network=FAST_NET)  # fmt: skip
 
 
 def test_config_checks_and_schedule():

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from tiny_nets import TINY_NET, TINY_NET_FLAGS
 
 from train import pbt, ppo
 from train.pbt import CONTINUOUS, SEARCH_SPACE, Choice, Range
@@ -134,11 +135,6 @@ def test_bad_population_settings_give_clear_errors():
 
 TINY = dict(task="goto_goal", room_counts=(1,), num_envs=8, num_steps=8, num_epochs=1, num_minibatches=2,
             pool_size=32, pool_refresh=16, total_steps=8 * 8 * 6, seed=5)  # fmt: skip
-# a tiny network: what these tests check (devices, processes) does not depend on its size, and compiling the
-# full one took most of their time
-TINY_NET = dict(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
-TINY_NET_FLAGS = ["--network-conv-features", "4,4,4", "--network-direction-features", "4", "--network-embed-dim", "4",
-                  "--network-gru-features", "8", "--network-hidden", "16"]  # fmt: skip
 
 EQUALITY = textwrap.dedent(
     f"""
@@ -149,7 +145,7 @@ EQUALITY = textwrap.dedent(
     from train.ppo import PPOConfig
 
     assert len(jax.devices()) == 2, jax.devices()
-    cfg = pbt.PBTConfig(PPOConfig(**{TINY!r}, network=NetworkConfig(**{TINY_NET!r})), population=2, interval=3)
+    cfg = pbt.PBTConfig(PPOConfig(**{TINY!r}, network={TINY_NET!r}), population=2, interval=3)
     out = {{}}
     for devices in (1, 2):
         with tempfile.TemporaryDirectory() as d:

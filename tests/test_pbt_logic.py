@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_nets import TINY_NET
 
 from train import distributed, pbt, pbt_search
 from train.pbt import CONTINUOUS, HYPER_FIELDS, SEARCH_SPACE, Choice, Hyperparams, Range
@@ -185,7 +186,7 @@ def test_a_score_waits_for_recent_episodes_of_the_agent_itself():
 # --- the host loop on scripted episodes: rounds, a kill after a checkpoint, --resume ----------
 
 TINY = PPOConfig(task="goto_goal", room_counts=(1,), num_envs=8, num_steps=8, num_epochs=1, num_minibatches=2,
-                 pool_size=32, pool_refresh=16, total_steps=8 * 8 * 8, seed=5)  # fmt: skip
+                 pool_size=32, pool_refresh=16, total_steps=8 * 8 * 8, seed=5, network=TINY_NET)  # fmt: skip
 CFG = pbt.PBTConfig(TINY, population=4, interval=2, resample_p=0.0, proposal="pb2")  # rounds at 2, 4, 6 of 8
 BATCH = TINY.batch_size
 EPISODES = RECENT // 2  # finished per agent and update: a copy scores again two updates later

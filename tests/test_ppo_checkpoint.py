@@ -205,6 +205,8 @@ def test_init_from_a_shorter_frame_stack_widens_it_and_nothing_else(tmp_path, st
     assert widened["image"]["Conv2x2_0"]["kernel"].shape[2] == 8 * 3
     _, same = _init_params_from(tmp_path / "run", NetworkConfig())
     assert_same_tree(same, params)
+    _, scanned = _init_params_from(tmp_path / "run", NetworkConfig(mission_gru="scan"))  # the same parameters
+    assert_same_tree(scanned, params)
     with pytest.raises(ckpt.CheckpointError, match="can only be widened"):
         _init_params_from(tmp_path / "run", NetworkConfig(frames=2))
     with pytest.raises(ckpt.CheckpointError, match="differs from this run's$"):

@@ -3,11 +3,14 @@ forward call over the distinct mission prefixes (never per sample)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_nets import TINY_NET
 
 import jaxgrid
 from jaxgrid import wrappers as W
@@ -313,13 +316,17 @@ def test_prefix_forest_splits_into_padded_groups():
     assert sorted(zip(halves.row_group, halves.row_slot)) == sorted(set(zip(halves.row_group, halves.row_slot)))
     assert halves.leaf_sum.sum() == len(tokens)
     assert prefix_forest(tokens.copy(), 2) is halves
+    # unshared (`mission_gru="scan"`): every mission its own chain, so every level after the first is an identity
+    chains = prefix_forest(tokens, 2, shared=False)
+    assert chains.offsets[-1] == -(-len(tokens) // 2) * tokens.shape[1] and all(p is None for p in chains.parents[1:])
     with pytest.raises(ValueError, match="groups"):
         prefix_forest(tokens[:1], 2)
 
 
-def _table_and_grad(net, groups: int):
+def _table_and_grad(net, groups: int, mission_gru: str = "forest"):
     """The mission table of all 55 missions with the GRU in `groups` groups, and a loss's gradient through it."""
     model, params = net
+    model = ActorCritic(NetworkConfig(mission_gru=mission_gru))
     ids = np.arange(jaxgrid.NUM_MISSIONS)
     table = lambda p: model.apply({"params": p}, ids, groups, method=ActorCritic.mission_table)  # noqa: E731
     w = jax.random.normal(jax.random.key(7), (jaxgrid.NUM_MISSIONS, 128))
@@ -332,10 +339,11 @@ def whole_table(net):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("groups", [2, 4])
-def test_mission_table_in_groups_equals_the_whole(net, whole_table, groups):
-    """Splitting the GRU into groups (one per device when sharded) changes nothing but the rounding."""
-    (t1, g1), (tg, gg) = whole_table, _table_and_grad(net, groups)
+@pytest.mark.parametrize("groups,mission_gru", [(2, "forest"), (4, "forest"), (1, "scan"), (2, "scan")])
+def test_mission_table_in_groups_equals_the_whole(net, whole_table, groups, mission_gru):
+    """Splitting the GRU into groups (one per device when sharded) changes nothing but the rounding, and neither does
+    running every mission as its own scanned sequence (`mission_gru="scan"`) in place of the prefix forest."""
+    (t1, g1), (tg, gg) = whole_table, _table_and_grad(net, groups, mission_gru)
     np.testing.assert_allclose(tg, t1, atol=1e-6)
     for a, b in zip(jax.tree.leaves(gg), jax.tree.leaves(g1)):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
@@ -358,9 +366,8 @@ def older_frames(obs: W.StackedObservation, extra: int, key) -> W.StackedObserva
 
 
 def test_a_unit_view_scale_is_the_pixel_network_rescaled_and_steps_faster_on_colour(obs6):
-    small = dict(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
-    pixel_model, params = init_params(jax.random.key(0), NetworkConfig(**small))
-    unit_model, _ = init_params(jax.random.key(0), NetworkConfig(**small, view_scale="unit"))
+    pixel_model, params = init_params(jax.random.key(0), TINY_NET)
+    unit_model, _ = init_params(jax.random.key(0), dataclasses.replace(TINY_NET, view_scale="unit"))
     rescaled = rescale_view(params, "pixel", "unit")
     logits = lambda m: jax.jit(lambda p, o: m.apply({"params": p}, o, method=ActorCritic.logits))  # noqa: E731
     want = logits(pixel_model)(params, obs6)
@@ -380,9 +387,8 @@ def test_a_unit_view_scale_is_the_pixel_network_rescaled_and_steps_faster_on_col
 
 
 def test_a_colour_onehot_view_is_the_pixel_network_converted_and_reads_colours_as_categories(obs6):
-    small = dict(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
-    pixel_model, params = init_params(jax.random.key(0), NetworkConfig(**small))
-    onehot_model, fresh = init_params(jax.random.key(0), NetworkConfig(**small, view_scale="colour-onehot"))
+    pixel_model, params = init_params(jax.random.key(0), TINY_NET)
+    onehot_model, fresh = init_params(jax.random.key(0), dataclasses.replace(TINY_NET, view_scale="colour-onehot"))
     assert fresh["image"]["Conv2x2_0"]["kernel"].shape == (2, 2, 4 * 8, 4)  # 4 frames x (type, 6 colours, state)
     encoded = encode_view(obs6.image, "colour-onehot")
     assert encoded.dtype == jnp.uint8 and encoded.shape == obs6.image.shape[:-1] + (8,)
@@ -408,7 +414,8 @@ def test_a_colour_onehot_view_is_the_pixel_network_converted_and_reads_colours_a
 
 def test_a_widened_frame_stack_acts_as_the_shorter_one_and_can_learn_from_the_older_frames(net, obs6):
     model, params = net
-    wide_model, fresh = init_params(jax.random.key(0), NetworkConfig(frames=8))
+    # (the wide network's mission GRU runs as a scan: the same function, compiled faster)
+    wide_model, fresh = init_params(jax.random.key(0), NetworkConfig(frames=8, mission_gru="scan"))
     wide = widen_frames(params, 4, 8)
     chex.assert_trees_all_equal_shapes(wide, fresh)
     obs8 = older_frames(obs6, 4, jax.random.key(3))

@@ -13,6 +13,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from tiny_nets import TINY_NET
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -24,9 +25,9 @@ SCRIPT = textwrap.dedent(
     from train.ppo import PPOConfig, make_mesh, make_update
 
     assert len(jax.devices()) == 2, jax.devices()
-    # toggle: 12 missions, so the mission GRU runs in one group of them per device; a tiny network (the
-    # sharding does not depend on the layer sizes, the compile time does)
-    net = NetworkConfig(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
+    # toggle: 12 missions, so the mission GRU runs in one group of them per device; tests/tiny_nets.py's network
+    # (the sharding does not depend on the layer sizes, the compile time does), as JSON in argv
+    net = NetworkConfig.from_dict(json.loads(sys.argv[1]))
     cfg = PPOConfig(task="toggle", room_counts=(1,), num_envs=64, num_steps=8, num_minibatches=2,
                     pool_size=128, pool_refresh=16, seed=3, network=net)
     one, two = make_update(cfg, make_mesh(1)), make_update(cfg, make_mesh(2))
@@ -70,7 +71,7 @@ def test_two_device_update_equals_one_device():
     flags = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
     env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(ROOT))
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".cache" / "jax-tests"))
-    proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(TINY_NET.to_dict())], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     assert r["spec_two"] == ["P('data',)", 2, "P()"]  # envs split, params replicated

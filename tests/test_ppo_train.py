@@ -19,6 +19,7 @@ import jax
 import numpy as np
 import optax
 import pytest
+from tiny_nets import FAST_NET
 
 import jaxgrid
 from train import checkpoint as ckpt
@@ -30,7 +31,7 @@ from train.update_loop import _check_finite
 
 TINY = PPOConfig(
     task="goto_goal", room_counts=(1,), total_steps=100_000, num_envs=128, num_steps=16, num_minibatches=2,
-    lr_init=2e-3, lr_final=1e-3, pool_size=512, pool_refresh=64, seed=0,
+    lr_init=2e-3, lr_final=1e-3, pool_size=512, pool_refresh=64, seed=0, network=FAST_NET,
 )  # fmt: skip
 # 100k, not 80k: at 80k the greedy policy's eval ranged 4-21 over seeds 0-2 (training is chaotic in the
 # float rounding, so any change to the network's arithmetic moves it); at 100k it gave 17-23

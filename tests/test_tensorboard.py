@@ -10,6 +10,7 @@ import struct
 import sys
 
 import pytest
+from tiny_nets import TINY_NET_FLAGS
 
 from train import distill, pbt, ppo
 from train.run_folder import TB_DIR, TB_MISSING, RunFolder
@@ -79,7 +80,7 @@ def test_without_the_flag_no_tb_folder(tmp_path):
 
 TINY_FLAGS = ["--task", "goto_goal", "--rooms", "1", "--steps", "256", "--num-envs", "16", "--num-steps", "8",
               "--num-minibatches", "2", "--epochs", "1", "--pool-size", "32", "--pool-refresh", "16",
-              "--log-seconds", "0", "--tensorboard"]  # fmt: skip
+              "--log-seconds", "0", "--tensorboard", *TINY_NET_FLAGS]  # fmt: skip
 
 
 @pytest.mark.parametrize("trainer, argv", [

@@ -40,17 +40,16 @@ def test_throughput_smoke(tmp_path, monkeypatch):
     assert base.SKIPPED in throughput.format_table(skipped)
 
 
-# A tiny network and a 1-room world: the rows' code paths, not their speed (compiling PPO dominates).
-TINY_NET = dict(conv_features=(4, 4, 4), direction_features=4, embed_dim=4, gru_features=8, hidden=(16,))
+# The rows' code paths, not their speed (compiling PPO dominates): tests/tiny_nets.py's network, a 1-room world.
 
 
 @pytest.mark.slow
 def test_ppo_training_rows():
     pytest.importorskip("optax")  # the `train` extra
-    from train.network import NetworkConfig
+    from tiny_nets import TINY_NET
 
     result = training.measure_ppo(8, 4, 1, task="goto_goal", room_counts=(1,), num_epochs=1, num_minibatches=1,
-                                    pool_size=16, network=NetworkConfig(**TINY_NET))
+                                    pool_size=16, network=TINY_NET)
     rows = [base.record("ppo", "ours", training.PPO_VIEW, 8, **result)]
     assert rows[0]["steps_per_s"] > 0 and rows[0]["compile_s"] > 0
     assert result["samples_per_update"] == 32 and 0 < result["rollout_frac"] < 1
@@ -78,10 +77,10 @@ def test_ppo_training_rows():
 @pytest.mark.slow
 def test_population_training_rows():
     pytest.importorskip("optax")  # the `train` extra
-    from train.network import NetworkConfig
+    from tiny_nets import TINY_NET
 
     result = training.measure_population(2, 8, 4, 1, task="goto_goal", room_counts=(1,), num_epochs=1,
-                                           num_minibatches=1, pool_size=16, network=NetworkConfig(**TINY_NET))
+                                           num_minibatches=1, pool_size=16, network=TINY_NET)
     assert result["samples_per_update"] == 2 * 32 and result["population"] == 2
     assert result["steps_per_s"] == pytest.approx(64 / result["median_repeat_s"])
     row = throughput.add_ratios([base.record("pbt", "ours: jax PBT, 2 agents", training.PPO_VIEW, 8, **result)])

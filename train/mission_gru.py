@@ -172,10 +172,14 @@ def _prefix_forest(tokens_bytes: bytes, shape: tuple[int, int], groups: int) -> 
     )
 
 
-def prefix_forest(tokens: np.ndarray, groups: int = 1) -> PrefixForest:
+def prefix_forest(tokens: np.ndarray, groups: int = 1, shared: bool = True) -> PrefixForest:
     """The `PrefixForest` of integer token sequences (M, L) (a static NumPy array) split into
-    `groups` groups (contiguous in sorted order); `groups=1` is the `prefix_tree` of them all."""
+    `groups` groups (contiguous in sorted order); `groups=1` is the `prefix_tree` of them all.
+    `shared=False` gives the forest in which no two sequences share a prefix (each its own chain),
+    whose levels after the first are all identities: one scanned step (see `MIN_SCANNED_RUN`)."""
     tokens = np.ascontiguousarray(tokens, np.int64)
+    if not shared and tokens.ndim == 2:
+        tokens = _chain_tokens(*tokens.shape)
     if tokens.ndim != 2:
         raise ValueError(f"prefix_forest expects (sequences, length) tokens, got shape {tokens.shape}")
     if not 1 <= groups <= tokens.shape[0]:

@@ -53,6 +53,12 @@ ALL_MISSIONS = np.arange(NUM_MISSIONS, dtype=np.int32)
 # colour code is a category, and telling one colour from its neighbours in a scalar code takes two units of a relu
 # layer, where a one-hot makes "is it red" one weight. Per channel of one frame (after `encode_view`).
 VIEW_SCALES = ("pixel", "unit", "colour-onehot")
+
+# How the mission GRU runs over the 55 missions; the same function either way. "forest" computes each shared prefix
+# once and unrolls the levels where missions branch (the fastest to run); "scan" runs every mission as its own
+# sequence, one scanned GRU step: its gradient compiles about 5x faster and runs about 1.35x slower
+# (docs/PERFORMANCE.md, "The mission GRU as one scan"), the choice for short runs and the tests.
+MISSION_GRUS = ("forest", "scan")
 _VIEW_CHANNEL_SCALE = {
     "pixel": (1 / 255, 1 / 255, 1 / 255),
     "unit": (1 / (len(OBJECT_NAMES) - 1), 1 / (NUM_COLOURS - 1), 1 / DOOR_LOCKED),
@@ -89,12 +95,17 @@ class NetworkConfig:
                                    "colour-onehot (unit, with the colour one-hot); --init-from converts exactly "
                                    "(`rescale_view`; from colour-onehot to nothing else)",
                                    choices=VIEW_SCALES)  # fmt: skip
+    mission_gru: str = config_field("forest", "how the mission GRU runs, the same function either way: forest (shared "
+                                    "prefixes once: the fastest to run) or scan (each mission its own sequence: ~5x "
+                                    "faster to compile, for short runs)", choices=MISSION_GRUS)  # fmt: skip
 
     def __post_init__(self):
         if self.frames < 1:
             raise ValueError(f"frames must be at least 1, got {self.frames}")
         if self.view_scale not in VIEW_SCALES:
             raise ValueError(f"view_scale must be one of {', '.join(VIEW_SCALES)}, got {self.view_scale!r}")
+        if self.mission_gru not in MISSION_GRUS:
+            raise ValueError(f"mission_gru must be one of {', '.join(MISSION_GRUS)}, got {self.mission_gru!r}")
 
     @property
     def image_features(self) -> int:
@@ -234,7 +245,7 @@ class ActorCritic(nn.Module):
         device; see `PrefixForest`. The same numbers either way, up to rounding."""
         ids = np.asarray(ids, np.int32)
         tokens = MISSION_TOKENS[ids]
-        hidden = self.gru(self.embed(jnp.asarray(tokens)), prefix_forest(tokens, groups), spread)
+        hidden = self.gru(self.embed(jnp.asarray(tokens)), prefix_forest(tokens, groups, self.config.mission_gru == "forest"), spread)
         return jnp.zeros((NUM_MISSIONS, self.config.gru_features), hidden.dtype).at[ids].set(hidden)
 
     def _direction_image(self, obs: StackedObservation) -> tuple[jax.Array, jax.Array]:

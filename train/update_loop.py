@@ -116,15 +116,17 @@ def _resume(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, log) -> tuple[
 
 def _init_params_from(path, network: NetworkConfig):
     """(checkpoint, parameters) of `--init-from`: its network must be this run's, or this run's with a
-    shorter frame stack (widened with zero weights on the added frames) or another `view_scale` (its first
-    kernel rescaled): either way it starts acting as it did."""
+    shorter frame stack (widened with zero weights on the added frames), another `view_scale` (its first
+    kernel rescaled) or another `mission_gru` (the same parameters): either way it starts acting as it did."""
     peek = ckpt.load(path)
     try:
         source_network = NetworkConfig.from_dict(peek.config["network"])
     except (KeyError, TypeError, ValueError) as e:
         raise ckpt.CheckpointError(f"--init-from {peek.path}: unreadable network config ({e})") from None
     narrower = source_network.frames > network.frames
-    if narrower or dataclasses.replace(source_network, frames=network.frames, view_scale=network.view_scale) != network:
+    if narrower or dataclasses.replace(
+        source_network, frames=network.frames, view_scale=network.view_scale, mission_gru=network.mission_gru
+    ) != network:
         why = f" (frames {source_network.frames}, this run {network.frames}: a stack can only be widened)" if narrower else ""
         raise ckpt.CheckpointError(f"--init-from {peek.path}: its network config differs from this run's{why}")
     like = jax.eval_shape(lambda k: init_params(k, source_network)[1], jax.random.key(0))
