@@ -1,7 +1,7 @@
 """The networks of the trainer tests. What those tests check (resume, sharding, the population's bookkeeping, the
 loops' files) does not depend on the layer widths or on how the mission GRU runs, and most of the suite's time is
 spent compiling trainers: so the widths are tiny and the GRU runs as one scan (`mission_gru="scan"`, the same
-function as the prefix forest, whose unrolled gradient compiles about 5x slower; tests/test_ppo_network.py checks
+function as the prefix forest, whose unrolled gradient compiles about 4.5x slower; tests/test_ppo_network.py checks
 they agree). Tests of the network itself or of committed checkpoints use the real one."""
 
 from train.network import NetworkConfig

@@ -56,7 +56,7 @@ VIEW_SCALES = ("pixel", "unit", "colour-onehot")
 
 # How the mission GRU runs over the 55 missions; the same function either way. "forest" computes each shared prefix
 # once and unrolls the levels where missions branch (the fastest to run); "scan" runs every mission as its own
-# sequence, one scanned GRU step: its gradient compiles about 5x faster and runs about 1.35x slower
+# sequence, one scanned GRU step: its gradient compiles about 4.5x faster and runs about 1.5x slower
 # (docs/PERFORMANCE.md, "The mission GRU as one scan"), the choice for short runs and the tests.
 MISSION_GRUS = ("forest", "scan")
 _VIEW_CHANNEL_SCALE = {
@@ -96,7 +96,7 @@ class NetworkConfig:
                                    "(`rescale_view`; from colour-onehot to nothing else)",
                                    choices=VIEW_SCALES)  # fmt: skip
     mission_gru: str = config_field("forest", "how the mission GRU runs, the same function either way: forest (shared "
-                                    "prefixes once: the fastest to run) or scan (each mission its own sequence: ~5x "
+                                    "prefixes once: the fastest to run) or scan (each mission its own sequence: ~4x "
                                     "faster to compile, for short runs)", choices=MISSION_GRUS)  # fmt: skip
 
     def __post_init__(self):
