@@ -48,6 +48,13 @@ def test_no_flags_give_the_defaults_and_given_flags_override():
     assert cli.given(args, flags)[("network", "hidden")] == (32, 16)
 
 
+def test_the_trainer_tests_flags_are_their_tiny_network():
+    from tiny_nets import TINY_NET, TINY_NET_FLAGS
+
+    p, flags = parser_for(PPOConfig)
+    assert cli.config_from_flags(PPOConfig, p.parse_args(TINY_NET_FLAGS), flags).network == TINY_NET
+
+
 def test_subtasks_reweight_task_alls_mix_and_survive_a_saved_config():
     p, flags = parser_for(PPOConfig)
     cfg = cli.config_from_flags(PPOConfig, p.parse_args(["--task", "all", "--subtasks", "pickup,pickup,toggle"]), flags)

@@ -178,10 +178,10 @@ def prefix_forest(tokens: np.ndarray, groups: int = 1, shared: bool = True) -> P
     `shared=False` gives the forest in which no two sequences share a prefix (each its own chain),
     whose levels after the first are all identities: one scanned step (see `MIN_SCANNED_RUN`)."""
     tokens = np.ascontiguousarray(tokens, np.int64)
-    if not shared and tokens.ndim == 2:
-        tokens = _chain_tokens(*tokens.shape)
     if tokens.ndim != 2:
         raise ValueError(f"prefix_forest expects (sequences, length) tokens, got shape {tokens.shape}")
+    if not shared:
+        tokens = _chain_tokens(*tokens.shape)
     if not 1 <= groups <= tokens.shape[0]:
         raise ValueError(f"cannot split {tokens.shape[0]} sequences into {groups} groups")
     return _prefix_forest(tokens.tobytes(), tokens.shape, groups)

@@ -53,17 +53,18 @@ ALL_MISSIONS = np.arange(NUM_MISSIONS, dtype=np.int32)
 # colour code is a category, and telling one colour from its neighbours in a scalar code takes two units of a relu
 # layer, where a one-hot makes "is it red" one weight. Per channel of one frame (after `encode_view`).
 VIEW_SCALES = ("pixel", "unit", "colour-onehot")
+_VIEW_CHANNEL_SCALE = {
+    "pixel": (1 / 255, 1 / 255, 1 / 255),
+    "unit": (1 / (len(OBJECT_NAMES) - 1), 1 / (NUM_COLOURS - 1), 1 / DOOR_LOCKED),
+    "colour-onehot": (1 / (len(OBJECT_NAMES) - 1), *(1.0,) * NUM_COLOURS, 1 / DOOR_LOCKED),
+}
+
 
 # How the mission GRU runs over the 55 missions; the same function either way. "forest" computes each shared prefix
 # once and unrolls the levels where missions branch (the fastest to run); "scan" runs every mission as its own
 # sequence, one scanned GRU step: its gradient compiles about 4.5x faster and runs about 1.5x slower
 # (docs/PERFORMANCE.md, "The mission GRU as one scan"), the choice for short runs and the tests.
 MISSION_GRUS = ("forest", "scan")
-_VIEW_CHANNEL_SCALE = {
-    "pixel": (1 / 255, 1 / 255, 1 / 255),
-    "unit": (1 / (len(OBJECT_NAMES) - 1), 1 / (NUM_COLOURS - 1), 1 / DOOR_LOCKED),
-    "colour-onehot": (1 / (len(OBJECT_NAMES) - 1), *(1.0,) * NUM_COLOURS, 1 / DOOR_LOCKED),
-}
 
 
 def encode_view(image: jax.Array, view_scale: str) -> jax.Array:
@@ -245,7 +246,8 @@ class ActorCritic(nn.Module):
         device; see `PrefixForest`. The same numbers either way, up to rounding."""
         ids = np.asarray(ids, np.int32)
         tokens = MISSION_TOKENS[ids]
-        hidden = self.gru(self.embed(jnp.asarray(tokens)), prefix_forest(tokens, groups, self.config.mission_gru == "forest"), spread)
+        forest = prefix_forest(tokens, groups, shared=self.config.mission_gru == "forest")
+        hidden = self.gru(self.embed(jnp.asarray(tokens)), forest, spread)
         return jnp.zeros((NUM_MISSIONS, self.config.gru_features), hidden.dtype).at[ids].set(hidden)
 
     def _direction_image(self, obs: StackedObservation) -> tuple[jax.Array, jax.Array]:
