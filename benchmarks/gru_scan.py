@@ -52,7 +52,8 @@ def _args(forest, width: int):
 def measure(width: int, rounds: int, calls: int) -> list[dict]:
     forest = prefix_forest(jaxgrid.MISSION_TOKENS)
     chains = prefix_forest(jaxgrid.MISSION_TOKENS, shared=False)
-    variants = {"scanned": (forest, MIN_SCANNED_RUN), "unrolled": (forest, UNROLLED), "chains": (chains, MIN_SCANNED_RUN)}
+    variants = {"scanned": (forest, MIN_SCANNED_RUN), "unrolled": (forest, UNROLLED),
+                "chains": (chains, MIN_SCANNED_RUN)}
     compile_s = {v: [] for v in variants}
     call_s = {v: [] for v in variants}
     for _ in range(rounds):

@@ -30,8 +30,9 @@ on subtask worlds and hand-overs alike, `unpooled_f16` a network without the fir
 (`NetworkConfig.pool`), 16 frames, from oracle imitation and the same fine-tuning, `unpooled_f16_pickup2x` it after
 8M more steps with pickup worlds drawn twice as often. The default rows are the paper's
 table and its ceilings, plus ours: {verified, symbolic} x {all, distilled, moe, plan_tuned, plan_tuned_f16,
-generalist_f8, generalist_f16, unpooled_f16, unpooled_f16_pickup2x, oracle}, and complex and complex_unpooled_f16 end to end
-(`complex_unpooled_f16` is unpooled_f16's recipe with complex missions in place of subtasks: the fair baseline).
+generalist_f8, generalist_f16, unpooled_f16, unpooled_f16_pickup2x, oracle}, and complex and complex_unpooled_f16
+end to end (`complex_unpooled_f16` is unpooled_f16's recipe with complex missions in place of subtasks: the fair
+baseline).
 
 Output: Table 10 (mean reward x 100 and success rate with 95% intervals, the paper's numbers
 beside), Table 11 (the first 10 episodes), failure attribution per row (invalid plan,

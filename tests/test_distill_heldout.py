@@ -21,8 +21,7 @@ from jaxgrid import wrappers as W
 from jaxgrid.missions import MISSION_TOKENS, NUM_MISSIONS
 from train import distill as D
 from train.executors import load_model
-from train.network import NetworkConfig, init_params
-
+from train.network import init_params
 
 
 def synthetic_dataset(lengths, probs: np.ndarray | None = None, seed: int = 0, shuffle: bool = False) -> D.Dataset:

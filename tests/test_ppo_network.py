@@ -325,7 +325,7 @@ def test_prefix_forest_splits_into_padded_groups():
 
 def _table_and_grad(net, groups: int, mission_gru: str = "forest"):
     """The mission table of all 55 missions with the GRU in `groups` groups, and a loss's gradient through it."""
-    model, params = net
+    _, params = net
     model = ActorCritic(NetworkConfig(mission_gru=mission_gru))
     ids = np.arange(jaxgrid.NUM_MISSIONS)
     table = lambda p: model.apply({"params": p}, ids, groups, method=ActorCritic.mission_table)  # noqa: E731

@@ -71,7 +71,8 @@ def test_two_device_update_equals_one_device():
     flags = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
     env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(ROOT))
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".cache" / "jax-tests"))
-    proc = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(TINY_NET.to_dict())], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    args = [sys.executable, "-c", SCRIPT, json.dumps(TINY_NET.to_dict())]
+    proc = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(proc.stdout.strip().splitlines()[-1])
     assert r["spec_two"] == ["P('data',)", 2, "P()"]  # envs split, params replicated

@@ -40,11 +40,9 @@ def test_throughput_smoke(tmp_path, monkeypatch):
     assert base.SKIPPED in throughput.format_table(skipped)
 
 
-# The rows' code paths, not their speed (compiling PPO dominates): tests/tiny_nets.py's network, a 1-room world.
-
-
 @pytest.mark.slow
 def test_ppo_training_rows():
+    """The rows' code paths, not their speed (compiling PPO dominates): tests/tiny_nets.py's network, a 1-room world."""
     pytest.importorskip("optax")  # the `train` extra
     from tiny_nets import TINY_NET
 

@@ -97,7 +97,7 @@ class NetworkConfig:
                                    "(`rescale_view`; from colour-onehot to nothing else)",
                                    choices=VIEW_SCALES)  # fmt: skip
     mission_gru: str = config_field("forest", "how the mission GRU runs, the same function either way: forest (shared "
-                                    "prefixes once: the fastest to run) or scan (each mission its own sequence: ~4x "
+                                    "prefixes once: the fastest to run) or scan (each mission its own sequence: ~4.5x "
                                     "faster to compile, for short runs)", choices=MISSION_GRUS)  # fmt: skip
 
     def __post_init__(self):
