@@ -44,8 +44,20 @@ class Executor:
 
 @functools.lru_cache(maxsize=None)
 def model_policy(config: NetworkConfig):
-    """Greedy (argmax) actions of the network; policy_params = (params, mission table)."""
+    """Greedy (argmax) actions of the network; policy_params = (params, mission table). A network with a
+    recurrent core gives the stateful pair (`stateful`), its memory zero at the first step and carried after."""
     model = ActorCritic(config)
+    if config.core:
+
+        def init(states):
+            return jnp.zeros(states.step_count.shape + (config.core,), jnp.float32)
+
+        def act_recurrent(policy_params, state, obs, key, memory):
+            params, table = policy_params
+            pi, _, memory_out = model.apply({"params": params}, obs, memory, table, method=ActorCritic.recurrent)
+            return jnp.argmax(pi.logits, axis=-1).astype(jnp.int32), memory_out
+
+        return init, act_recurrent
 
     def act(policy_params, state, obs, key):
         params, table = policy_params

@@ -92,6 +92,9 @@ class ImitateConfig(PPOConfig):
             raise ValueError(f"label_where must be all or target-seen, got {self.label_where!r}")
         if not 0.0 < self.oracle_decay <= 1.0:
             raise ValueError(f"oracle_decay must be in (0, 1], got {self.oracle_decay}")
+        if self.network.core:
+            raise ValueError("imitation trains networks without a recurrent core (--network-core 0); "
+                             "train/ppo.py trains one with a core")
 
     def oracle_prob_at(self, update):
         """The mixture probability at `update` (0-based; traced or int)."""

@@ -42,6 +42,7 @@ from train.cli import config_field
 from train.categorical import Categorical
 from train.conv2x2 import Conv2x2
 from train.mission_gru import MissionGRU, prefix_forest
+from train.recurrent_core import CoreParams, core_sequence, core_step
 
 ALL_MISSIONS = np.arange(NUM_MISSIONS, dtype=np.int32)
 
@@ -99,6 +100,10 @@ class NetworkConfig:
     mission_gru: str = config_field("forest", "how the mission GRU runs, the same function either way: forest (shared "
                                     "prefixes once: the fastest to run) or scan (each mission its own sequence: ~4.5x "
                                     "faster to compile, for short runs)", choices=MISSION_GRUS)  # fmt: skip
+    core: int = config_field(0, "width of a GRU over time between the features and the heads, a memory beyond the "
+                             "frame stack (train/recurrent_core.py); 0: none, the paper's. --init-from a network "
+                             "without one adds it (`add_core`: zero weights into the heads, so it starts acting as "
+                             "it did)")
 
     def __post_init__(self):
         if self.frames < 1:
@@ -107,6 +112,13 @@ class NetworkConfig:
             raise ValueError(f"view_scale must be one of {', '.join(VIEW_SCALES)}, got {self.view_scale!r}")
         if self.mission_gru not in MISSION_GRUS:
             raise ValueError(f"mission_gru must be one of {', '.join(MISSION_GRUS)}, got {self.mission_gru!r}")
+        if self.core < 0:
+            raise ValueError(f"core must be >= 0 (0: no recurrent core), got {self.core}")
+
+    @property
+    def features(self) -> int:
+        """The width of [direction, image, mission], what the heads (and a core) read."""
+        return self.direction_features + self.image_features + self.gru_features
 
     @property
     def image_features(self) -> int:
@@ -234,9 +246,10 @@ class ActorCritic(nn.Module):
         self.direction = dense(cfg.direction_features)
         self.embed = nn.Embed(cfg.vocab_size, cfg.embed_dim, embedding_init=nn.initializers.normal(1.0))
         self.gru = MissionGRU(cfg.gru_features)
-        n_features = cfg.direction_features + cfg.image_features + cfg.gru_features
-        self.actor = MLPParams((n_features, *cfg.hidden, cfg.num_actions))
-        self.critic = MLPParams((n_features, *cfg.hidden, 1))
+        if cfg.core:
+            self.core = CoreParams(cfg.features, cfg.core)
+        self.actor = MLPParams((cfg.features + cfg.core, *cfg.hidden, cfg.num_actions))
+        self.critic = MLPParams((cfg.features + cfg.core, *cfg.hidden, 1))
 
     def mission_table(self, ids: np.ndarray = ALL_MISSIONS, groups: int = 1, spread=None) -> jax.Array:
         """(55, gru_features): the GRU's final state for the missions `ids` (a static NumPy array), zero rows elsewhere.
@@ -269,19 +282,48 @@ class ActorCritic(nn.Module):
         kernel, bias = layers[0]
         n_dir, n_img = direction.shape[-1], image.shape[-1]
         first = (direction @ kernel[:n_dir] + image @ kernel[n_dir : n_dir + n_img]
-                 + (table @ kernel[n_dir + n_img :])[obs.mission_id] + bias)
+                 + (table @ kernel[n_dir + n_img : self.config.features])[obs.mission_id] + bias)
         return mlp(layers, first)
 
+    def _no_core(self):
+        if self.config.core:
+            raise ValueError("this network has a recurrent core: call `recurrent` or `sequence` with its memory")
+
     def __call__(self, obs: StackedObservation, table: jax.Array | None = None):
+        self._no_core()
         out = self._heads(side_by_side(self.actor(), self.critic()), obs, table)
         return Categorical.from_logits(out[:, :-1]), out[:, -1]
 
+    def _memory_heads(self, features: jax.Array, memory_out: jax.Array):
+        """(Categorical, value) of the heads over [features, memory_out]."""
+        kernel, bias = (layers := side_by_side(self.actor(), self.critic()))[0]
+        out = mlp(layers, features @ kernel[: self.config.features] + memory_out @ kernel[self.config.features :] + bias)
+        return Categorical.from_logits(out[:, :-1]), out[:, -1]
+
+    def recurrent(self, obs: StackedObservation, memory: jax.Array, table: jax.Array | None = None):
+        """One step of a network with a core: obs (B,), memory (B, core) -> (Categorical, value (B,), memory_out).
+        The next step's memory is `recurrent_core.next_memory(memory_out, ended)`."""
+        features = self.features(obs, table)
+        memory_out = core_step(self.core(), memory, features)
+        return (*self._memory_heads(features, memory_out), memory_out)
+
+    def sequence(self, obs: StackedObservation, memory: jax.Array, ended: jax.Array, table: jax.Array | None = None):
+        """A rollout of a network with a core: obs (T, B) leaves, memory (B, core) entering step 0, ended (T, B) ->
+        (Categorical over (T x B,), values (T x B,)): `recurrent` step by step, the features computed in one batch."""
+        t, b = ended.shape
+        flat = jax.tree.map(lambda x: x.reshape((t * b,) + x.shape[2:]), obs)
+        features = self.features(flat, table)
+        memory_out = core_sequence(self.core(), memory, features.reshape(t, b, -1), ended)
+        return self._memory_heads(features, memory_out.reshape(t * b, -1))
+
     def logits(self, obs: StackedObservation, table: jax.Array | None = None) -> jax.Array:
         """The actor alone (B, 7), for distillation (the critic is not computed)."""
+        self._no_core()
         return self._heads(self.actor(), obs, table)
 
     def value(self, obs: StackedObservation, table: jax.Array | None = None) -> jax.Array:
         """The critic alone (B,), for bootstrapping truncated episodes."""
+        self._no_core()
         return self._heads(self.critic(), obs, table)[:, 0]
 
 
@@ -298,6 +340,10 @@ def dummy_obs(batch: int = 1, frames: int = N_FRAMES) -> StackedObservation:
 @functools.lru_cache(maxsize=None)
 def _jitted_init(config: NetworkConfig):
     model = ActorCritic(config)
+    if config.core:  # `recurrent` reaches every parameter, the core's too
+        memory = jnp.zeros((1, config.core), jnp.float32)
+        return model, jax.jit(lambda key: model.init(key, dummy_obs(1, config.frames), memory,
+                                                     method=ActorCritic.recurrent)["params"])  # fmt: skip
     return model, jax.jit(lambda key: model.init(key, dummy_obs(1, config.frames))["params"])
 
 
@@ -325,6 +371,21 @@ def widen_frames(params, from_frames: int, to_frames: int):
     direction = jnp.concatenate([jnp.zeros((added * rows, direction.shape[1]), direction.dtype), direction])
     image = dict(params["image"], Conv2x2_0=dict(params["image"]["Conv2x2_0"], kernel=conv))
     return dict(params, image=image, direction=dict(params["direction"], kernel=direction))
+
+
+def add_core(params, network: NetworkConfig, key: jax.Array):
+    """Parameters for `network` (which has a core) that act exactly as `params` (the same network without
+    one) do: a fresh core, and zero rows for its output in the heads' first layers, so training starts
+    from the trained policy and learns what to remember (as `widen_frames` does for older frames)."""
+    if not network.core or "core" in params:
+        raise ValueError("add_core adds a recurrent core to the parameters of a network without one")
+    fresh = init_params(key, network)[1]
+    out = dict(params, core=fresh["core"])
+    for head in ("actor", "critic"):
+        first = params[head]["Dense_0"]
+        kernel = jnp.concatenate([first["kernel"], jnp.zeros((network.core, first["kernel"].shape[1]), first["kernel"].dtype)])
+        out[head] = dict(params[head], Dense_0=dict(first, kernel=kernel))
+    return out
 
 
 def rescale_view(params, from_scale: str, to_scale: str):

@@ -71,6 +71,10 @@ class PPOConfig:
             raise ValueError(
                 f"num_envs x num_steps = {self.batch_size} is not divisible by {self.num_minibatches} minibatches"
             )
+        if self.network.core and self.num_envs % self.num_minibatches:
+            # with a recurrent core a minibatch is whole rollouts of num_envs / num_minibatches envs
+            raise ValueError(f"a recurrent core's minibatches are envs: num_envs = {self.num_envs} is not divisible "
+                             f"by {self.num_minibatches} minibatches")  # fmt: skip
         if self.num_steps > self.env_params().max_steps:
             # GAE's truncation bootstrap keeps one final obs per env per rollout
             raise ValueError(f"num_steps must be <= max_steps ({self.env_params().max_steps}), got {self.num_steps}")

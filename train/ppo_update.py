@@ -26,6 +26,7 @@ from train import distributed, start_states
 from train.network import ActorCritic, init_params
 from train.ppo_algorithm import gae, learning_rate, make_optimizer, normalize_advantages, ppo_loss, shuffled_indices
 from train.ppo_config import Hyperparams, PPOConfig, task_mission_ids
+from train.recurrent_core import next_memory
 
 RECENT = 100  # episodes in the running mean of the progress line
 
@@ -45,6 +46,7 @@ class Runner:
     recent_length: jax.Array  # (RECENT,)
     recent_count: jax.Array  # () how many of the RECENT slots are filled
     update: jax.Array  # () int32, updates done so far
+    memory: object = ()  # (num_envs, core) the recurrent core's memory entering the next step; () without a core
 
 
 @struct.dataclass
@@ -58,12 +60,13 @@ class Transition:
     truncated: jax.Array
     episode_return: jax.Array  # return so far including this step (read where the episode ended)
     episode_length: jax.Array
+    memory: object = ()  # (num_envs, core) the core's memory entering this step; () without a core
 
 
 def runner_shardings(runner: Runner, mesh: Mesh) -> Runner:
     """Env-axis leaves split over the mesh's "data" axis; everything else replicated."""
     data, rep = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
-    env_axis = {"env", "ep_return", "ep_length"}
+    env_axis = {"env", "ep_return", "ep_length", "memory"}
     return Runner(
         **{
             f.name: jax.tree.map(lambda _: data if f.name in env_axis else rep, getattr(runner, f.name))
@@ -169,37 +172,50 @@ def refresh(s: UpdateSetup, key, pool):
 def rollout(s: UpdateSetup, runner: Runner, hp: Hyperparams | None = None):
     """num_steps of all envs -> (runner, trajectory (T, N), advantages, returns, stats)."""
     hp = s.default_hp if hp is None else hp
-    params, n_envs = runner.params, s.cfg.num_envs
+    params, n_envs, core = runner.params, s.cfg.num_envs, s.cfg.network.core
     table = s.mission_table(params)
     vstep = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
 
+    def act(obs, memory):
+        """(policy, value, memory_out): memory_out is () without a core."""
+        if core:
+            return s.model.apply({"params": params}, obs, memory, table, method=ActorCritic.recurrent)
+        return (*s.model.apply({"params": params}, obs, table), ())
+
     def step(carry, _):
-        env, ep_return, ep_length, boot_obs, key = carry
+        env, ep_return, ep_length, boot, memory, key = carry
         key, k_act, k_env = jax.random.split(key, 3)
-        pi, value = s.model.apply({"params": params}, env.obs, table)
+        pi, value, memory_out = act(env.obs, memory)
         action = pi.sample(seed=k_act)
         log_prob = pi.log_prob(action)
         env_next, _, reward, terminated, truncated, info = vstep(
             jax.random.split(k_env, n_envs), env, action, s.env_params, runner.pool
         )
-        boot_obs = keep_final_obs(boot_obs, info["final_obs"], terminated, truncated)
+        # the final obs of a truncated episode, and the memory it would have been seen with
+        boot = keep_final_obs(boot, (info["final_obs"], memory_out), terminated, truncated)
         ep_return = ep_return + reward
         ep_length = ep_length + 1
-        tr = Transition(env.obs, action, log_prob, value, reward, terminated, truncated, ep_return, ep_length)
+        tr = Transition(env.obs, action, log_prob, value, reward, terminated, truncated, ep_return, ep_length, memory)
         ended = terminated | truncated
-        carry = (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot_obs, key)
+        memory = next_memory(memory_out, ended) if core else ()
+        carry = (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot, memory, key)
         return carry, tr
 
     key, k_roll = jax.random.split(runner.key)
-    carry0 = (runner.env, runner.ep_return, runner.ep_length, runner.env.obs, k_roll)
-    (env, ep_return, ep_length, boot_obs, _), traj = jax.lax.scan(step, carry0, None, s.cfg.num_steps)
+    carry0 = (runner.env, runner.ep_return, runner.ep_length, (runner.env.obs, runner.memory), runner.memory, k_roll)
+    (env, ep_return, ep_length, (boot_obs, boot_memory), memory, _), traj = jax.lax.scan(step, carry0, None, s.cfg.num_steps)
 
-    last_value = s.model.apply({"params": params}, env.obs, table, method=ActorCritic.value)
-    boot_value = s.model.apply({"params": params}, boot_obs, table, method=ActorCritic.value)
+    if core:
+        last_value = act(env.obs, memory)[1]
+        boot_value = act(boot_obs, boot_memory)[1]
+    else:
+        last_value = s.model.apply({"params": params}, env.obs, table, method=ActorCritic.value)
+        boot_value = s.model.apply({"params": params}, boot_obs, table, method=ActorCritic.value)
     advantages, returns = gae(
         traj.reward, traj.value, traj.terminated, traj.truncated, boot_value, last_value, hp.gamma, hp.gae_lambda
     )
-    runner, stats = _record_episodes(runner.replace(env=env, ep_return=ep_return, ep_length=ep_length, key=key), traj)
+    runner = runner.replace(env=env, ep_return=ep_return, ep_length=ep_length, key=key, memory=memory)
+    runner, stats = _record_episodes(runner, traj)
     return runner, traj, advantages, returns, stats
 
 
@@ -233,17 +249,33 @@ def _loss(s: UpdateSetup, params, mb, hp):
     return ppo_loss(pi.log_prob(action), pi.entropy(), value, old_log_prob, old_value, adv, ret, hp)
 
 
+def _sequence_loss(s: UpdateSetup, params, mb, hp):
+    """`_loss` for a network with a core: the minibatch is whole rollouts of some envs (T, b), replayed from
+    the memory they started with (backpropagation through the rollout's time steps)."""
+    obs, action, old_log_prob, old_value, adv, ret, memory, ended = mb
+    pi, value = s.model.apply({"params": params}, obs, memory[0], ended, s.mission_table(params),
+                              method=ActorCritic.sequence)  # fmt: skip
+    flat = (x.reshape(-1) for x in (old_log_prob, old_value, adv, ret))
+    return ppo_loss(pi.log_prob(action.reshape(-1)), pi.entropy(), value, *flat, hp)
+
+
 def learn(s: UpdateSetup, runner: Runner, traj: Transition, advantages, returns, hp: Hyperparams | None = None):
-    """num_epochs x num_minibatches Adam steps on the flattened rollout -> (runner, metrics)."""
+    """num_epochs x num_minibatches Adam steps on the flattened rollout -> (runner, metrics).
+    With a recurrent core the minibatches are envs, each with its whole rollout (`_sequence_loss`)."""
     cfg = s.cfg
     hp = s.default_hp if hp is None else hp
     tx = s.tx if hp is s.default_hp else make_optimizer(cfg, hp)
+    core = cfg.network.core
     batch = (traj.obs, traj.action, traj.log_prob, traj.value, advantages, returns)
-    batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
+    if core:
+        batch = batch + (traj.memory, traj.terminated | traj.truncated)
+    else:
+        batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
+    loss = functools.partial(_sequence_loss if core else _loss, s)
 
     def minibatch_step(carry, mb):
         params, opt_state = carry
-        (total, aux), grads = jax.value_and_grad(functools.partial(_loss, s), has_aux=True)(params, mb, hp)
+        (total, aux), grads = jax.value_and_grad(loss, has_aux=True)(params, mb, hp)
         updates, opt_state = tx.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         return (params, opt_state), dict(aux, total_loss=total, grad_norm=optax.global_norm(grads))
@@ -254,6 +286,12 @@ def learn(s: UpdateSetup, runner: Runner, traj: Transition, advantages, returns,
     batch = jax.tree.map(lambda x: s.constrain(x, P()), batch)
 
     def epoch(carry, key):
+        if core:  # (T, E, ...) -> (minibatches, T, E / minibatches, ...): a minibatch is some envs' whole rollouts
+            perm = s.constrain(shuffled_indices(key, cfg.num_envs).reshape(cfg.num_minibatches, -1), P(None, "data"))
+            mbs = jax.tree.map(lambda x: s.constrain(jnp.moveaxis(x[:, perm], 1, 0), P(None, None, "data")), batch)
+            adv = mbs[4].reshape(cfg.num_minibatches, -1)
+            mbs = mbs[:4] + (normalize_advantages(adv, hp).reshape(mbs[4].shape),) + mbs[5:]
+            return jax.lax.scan(minibatch_step, carry, mbs)
         perm = shuffled_indices(key, cfg.batch_size).reshape(cfg.num_minibatches, cfg.minibatch_size)
         perm = s.constrain(perm, P(None, "data"))
         obs, action, log_prob, value, adv, ret = jax.tree.map(lambda x: s.constrain(x[perm], P(None, "data")), batch)
@@ -338,6 +376,7 @@ class PPOFunctions:
             ep_return=jnp.zeros(n, jnp.float32), ep_length=jnp.zeros(n, jnp.int32),
             recent_return=jnp.zeros(RECENT, jnp.float32), recent_length=jnp.zeros(RECENT, jnp.int32),
             recent_count=jnp.int32(0), update=jnp.int32(update),
+            memory=jnp.zeros((n, cfg.network.core), jnp.float32) if cfg.network.core else (),
         )  # fmt: skip
 
     def abstract_runner(self) -> Runner:

@@ -26,7 +26,7 @@ import numpy as np
 
 from train import checkpoint as ckpt
 from train import cli, distributed
-from train.network import NetworkConfig, init_params, rescale_view, widen_frames
+from train.network import NetworkConfig, add_core, init_params, rescale_view, widen_frames
 from train.ppo_config import HYPER_FIELDS, PPOConfig, read_hparams
 from train.ppo_update import PPOFunctions, Runner, make_mesh, runner_state, with_runner_state
 from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
@@ -114,24 +114,30 @@ def _resume(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, log) -> tuple[
     return runner, start_update, wall0
 
 
-def _init_params_from(path, network: NetworkConfig):
+def _init_params_from(path, network: NetworkConfig, key: jax.Array | None = None):
     """(checkpoint, parameters) of `--init-from`: its network must be this run's, or this run's with a
     shorter frame stack (widened with zero weights on the added frames), another `view_scale` (its first
-    kernel rescaled) or another `mission_gru` (the same parameters): either way it starts acting as it did."""
+    kernel rescaled), another `mission_gru` (the same parameters) or no recurrent core (one added, with
+    zero weights into the heads): either way it starts acting as it did."""
     peek = ckpt.load(path)
     try:
         source_network = NetworkConfig.from_dict(peek.config["network"])
     except (KeyError, TypeError, ValueError) as e:
         raise ckpt.CheckpointError(f"--init-from {peek.path}: unreadable network config ({e})") from None
     narrower = source_network.frames > network.frames
+    adds_core = network.core and not source_network.core
     if narrower or dataclasses.replace(
-        source_network, frames=network.frames, view_scale=network.view_scale, mission_gru=network.mission_gru
-    ) != network:
+        source_network, frames=network.frames, view_scale=network.view_scale, mission_gru=network.mission_gru,
+        core=network.core if adds_core else source_network.core,
+    ) != network:  # fmt: skip
         why = f" (frames {source_network.frames}, this run {network.frames}: a stack can only be widened)" if narrower else ""
         raise ckpt.CheckpointError(f"--init-from {peek.path}: its network config differs from this run's{why}")
     like = jax.eval_shape(lambda k: init_params(k, source_network)[1], jax.random.key(0))
     source = ckpt.load(peek.path, params_like=like)
     params = widen_frames(source.params, source_network.frames, network.frames)
+    if adds_core:
+        params = add_core(params, dataclasses.replace(source_network, frames=network.frames, core=network.core),
+                            jax.random.key(0) if key is None else key)
     try:
         return source, rescale_view(params, source_network.view_scale, network.view_scale)
     except ValueError as e:  # e.g. from colour-onehot, which has no exact conversion
@@ -146,7 +152,7 @@ def _start(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, resume: bool, i
     folder.start_fresh(csv_names=("curve.csv",))
     params = None
     if init_from is not None:
-        source, params = _init_params_from(init_from, cfg.network)
+        source, params = _init_params_from(init_from, cfg.network, jax.random.fold_in(key, 1))
         log(f"[{cfg.task}] initialised from {source.path} "
             f"({source.meta['env_steps']:,} env steps of {ckpt.trained_task(source.config)})")  # fmt: skip
     return fns.init_runner(key, params), 0, 0.0
@@ -178,6 +184,8 @@ def train(
     log = log if lead else (lambda *_: None)
     mesh = make_mesh(num_devices)
     n_dev = mesh.devices.size
+    if cfg.network.core and (cfg.num_envs // cfg.num_minibatches) % n_dev:
+        raise ValueError(f"a recurrent core's minibatch of {cfg.num_envs // cfg.num_minibatches} envs must divide over {n_dev} devices")
     if cfg.num_envs % n_dev or cfg.minibatch_size % n_dev:
         raise ValueError(f"num_envs ({cfg.num_envs}) and the minibatch ({cfg.minibatch_size}) must divide over {n_dev} devices")
     if updates_per_call < 1:
