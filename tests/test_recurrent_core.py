@@ -111,3 +111,26 @@ def test_a_network_with_a_core_is_a_stateful_executor(core_model):
     pi, _, out = model.apply({"params": params}, obs, jnp.zeros((4, CORE_NET.core)), method=ActorCritic.recurrent)
     np.testing.assert_array_equal(actions, jnp.argmax(pi.logits, -1))
     np.testing.assert_allclose(memory, out, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_imitation_replays_its_rollout_and_the_teacher_remembers_across_rollouts():
+    from train.imitate import ImitateConfig, make_imitation
+
+    cfg = ImitateConfig(task="goto_goal", room_counts=(2,), num_envs=8, num_steps=8, num_minibatches=2, pool_size=32,
+                        pool_refresh=8, network=CORE_NET, teacher="explorer-all", oracle_prob=0.0)  # fmt: skip
+    fns = make_imitation(cfg)
+    runner = fns.init_runner(jax.random.key(9))
+    assert runner.teacher_memory.shape == (8, 1, 11, 11) and not np.asarray(runner.teacher_memory).any()
+    after, traj, _, _ = jax.jit(fns.rollout)(runner)
+    ended = np.asarray(traj.terminated | traj.truncated)
+    pi, value = fns.setup.model.apply({"params": runner.params}, traj.obs, traj.core_memory[0], ended,
+                                      method=ActorCritic.sequence)  # fmt: skip
+    np.testing.assert_allclose(value, traj.value.reshape(-1), atol=1e-5)
+    np.testing.assert_array_equal(jnp.argmax(pi.logits, -1), traj.learner_action.reshape(-1))  # greedy learner
+    # an env whose episode goes on past the rollout keeps what its teacher saw (memory carried, not reset)
+    seen = np.asarray(after.teacher_memory).reshape(8, -1).any(-1)
+    running = ~ended.any(0)
+    assert seen[running].all()
+    runner, metrics = jax.jit(fns.update)(after)
+    assert np.isfinite(float(metrics["total_loss"]))

@@ -10,7 +10,9 @@ probability `oracle_prob`, decaying linearly to 0 over the first `oracle_decay` 
 else the learner's own, greedy by default: the behaviour that is evaluated), and every visited
 state is labelled with the oracle's action and its set of equally short actions (`--teacher
 explorer`: train/explorer.py's expert on the cells of the stack's views, as many as the network has
-frames; its memory starts afresh at every episode and every rollout of `num_steps`). The learner
+frames; `--teacher explorer-all`: on every view since the episode began, what a network with a recurrent
+core (`--network-core`) can remember; its memory starts afresh at every episode, carried across rollouts
+in `Runner.teacher_memory`). With a core the learner replays whole rollouts, as PPO does. The learner
 is then trained on that batch for `num_epochs` x `num_minibatches` Adam steps of cross-entropy
 to the label (smoothed by `label_smoothing`), or with `--target shortest` of -log the
 probability of the set, so the data always comes from the learner's current state distribution
@@ -50,9 +52,13 @@ from train.cli import config_field
 from train.explorer import explorer_decision, initial_memory, remember
 from train.network import ActorCritic
 from train.oracle import oracle_decision
-from train.ppo_algorithm import gae, learning_rate, shuffled_indices
+from train.ppo_algorithm import gae, learning_rate
 from train.ppo_config import PPOConfig
-from train.ppo_update import PPOFunctions, Runner, UpdateSetup, _record_episodes, keep_final_obs
+from train.ppo_update import PPOFunctions, Runner, UpdateSetup, _record_episodes, epoch_minibatches, keep_final_obs
+from train.recurrent_core import next_memory
+
+
+TEACHERS = ("oracle", "explorer", "explorer-all")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,9 +71,10 @@ class ImitateConfig(PPOConfig):
     target: str = config_field("oracle", "what the learner imitates: the oracle's one action (cross-entropy, smoothed) "
                                "or the set of its equally short actions (-log of their total probability)",
                                choices=("oracle", "shortest"))  # fmt: skip
-    teacher: str = config_field("oracle", "who labels: the BFS oracle on the full state, or train/explorer.py's expert on "
-                                "the cells of the frame stack's views (it sees what the learner sees)",
-                                choices=("oracle", "explorer"))  # fmt: skip
+    teacher: str = config_field("oracle", "who labels: the BFS oracle on the full state, train/explorer.py's expert on "
+                                "the cells of the frame stack's views (it sees what the learner sees), or on every view "
+                                "since the episode began (explorer-all: what a learner with a recurrent core can remember)",
+                                choices=TEACHERS)  # fmt: skip
     label_where: str = config_field("all", "which states the policy imitates on: all of them, or only those whose frame "
                                     "stack shows the mission's target, where the way can be read off what the learner "
                                     "sees (the critic still regresses every state)",
@@ -86,15 +93,12 @@ class ImitateConfig(PPOConfig):
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
         if self.target not in ("oracle", "shortest"):
             raise ValueError(f"target must be oracle or shortest, got {self.target!r}")
-        if self.teacher not in ("oracle", "explorer"):
-            raise ValueError(f"teacher must be oracle or explorer, got {self.teacher!r}")
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"teacher must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
         if self.label_where not in ("all", "target-seen"):
             raise ValueError(f"label_where must be all or target-seen, got {self.label_where!r}")
         if not 0.0 < self.oracle_decay <= 1.0:
             raise ValueError(f"oracle_decay must be in (0, 1], got {self.oracle_decay}")
-        if self.network.core:
-            raise ValueError("imitation trains networks without a recurrent core (--network-core 0); "
-                             "train/ppo.py trains one with a core")
 
     def oracle_prob_at(self, update):
         """The mixture probability at `update` (0-based; traced or int)."""
@@ -117,30 +121,42 @@ class Labelled:
     truncated: jax.Array
     episode_return: jax.Array
     episode_length: jax.Array
+    core_memory: object = ()  # (N, core) the learner's recurrent memory entering the step; () without a core
+
+
+def teacher_window(cfg: ImitateConfig) -> int:
+    """The views an explorer teacher remembers: the frame stack's, or every one (0) for explorer-all."""
+    return 0 if cfg.teacher == "explorer-all" else cfg.network.frames
 
 
 def rollout(s: UpdateSetup, runner: Runner):
     """num_steps of all envs under the oracle/learner mixture -> (runner, steps (T, N), returns (T, N), stats)."""
-    cfg, params, n_envs = s.cfg, runner.params, s.cfg.num_envs
+    cfg, params, n_envs, core = s.cfg, runner.params, s.cfg.num_envs, s.cfg.network.core
     table = s.mission_table(params)
     vstep = jax.vmap(W.train_step, in_axes=(0, 0, 0, None, None))
     beta = cfg.oracle_prob_at(runner.update)
 
-    # the explorer remembers as many views as the stack spans
-    see_through, window = s.env_params.see_through_walls, cfg.network.frames
+    # the explorer remembers as many views as the stack spans, or every view (explorer-all)
+    see_through, window = s.env_params.see_through_walls, teacher_window(cfg)
     fresh = initial_memory(window)
 
     def teach(env_state, memory):
-        """The teacher's (label, allowed, memory); the explorer's memory starts afresh at each episode and rollout."""
+        """The teacher's (label, allowed, memory); the explorer's memory starts afresh at each episode."""
         if cfg.teacher == "oracle":
             return (*jax.vmap(oracle_decision)(env_state), memory)
         memory = jax.vmap(lambda m, st: remember(m, st, window, see_through))(memory, env_state)
         return (*jax.vmap(explorer_decision)(env_state, memory), memory)
 
+    def act(obs, core_memory):
+        """The learner's (policy, value, memory_out); memory_out is () without a core."""
+        if core:
+            return s.model.apply({"params": params}, obs, core_memory, table, method=ActorCritic.recurrent)
+        return (*s.model.apply({"params": params}, obs, table), ())
+
     def step(carry, _):
-        env, ep_return, ep_length, boot_obs, memory, key = carry
+        env, ep_return, ep_length, boot, memory, core_memory, key = carry
         key, k_act, k_mix, k_env = jax.random.split(key, 4)
-        pi, value = s.model.apply({"params": params}, env.obs, table)
+        pi, value, core_out = act(env.obs, core_memory)
         mine = jnp.argmax(pi.logits, axis=-1) if cfg.learner_greedy else pi.sample(seed=k_act)
         label, allowed, memory = teach(env.env, memory)
         if cfg.target == "oracle":
@@ -149,26 +165,35 @@ def rollout(s: UpdateSetup, runner: Runner):
         env_next, _, reward, terminated, truncated, info = vstep(
             jax.random.split(k_env, n_envs), env, action, s.env_params, runner.pool
         )
-        boot_obs = keep_final_obs(boot_obs, info["final_obs"], terminated, truncated)
+        boot = keep_final_obs(boot, (info["final_obs"], core_out), terminated, truncated)
         ep_return, ep_length = ep_return + reward, ep_length + 1
         imitated = jnp.ones(n_envs, bool)
         if cfg.label_where == "target-seen":
             imitated = target_in_frames(env.obs.image, env.obs.mission_id).any(-1)
         rec = Labelled(env.obs, label, allowed, mine.astype(jnp.int32), imitated, value, reward, terminated, truncated,
-                       ep_return, ep_length)  # fmt: skip
+                       ep_return, ep_length, core_memory)  # fmt: skip
         ended = terminated | truncated
         memory = jnp.where(ended[:, None, None, None], fresh, memory)
-        return (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot_obs, memory, key), rec
+        core_memory = next_memory(core_out, ended) if core else ()
+        carry = (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot, memory, core_memory, key)
+        return carry, rec
 
     key, k_roll = jax.random.split(runner.key)
-    memory0 = s.constrain(jnp.broadcast_to(fresh, (n_envs, *fresh.shape)), P("data"))
-    carry0 = (runner.env, runner.ep_return, runner.ep_length, runner.env.obs, memory0, k_roll)
-    (env, ep_return, ep_length, boot_obs, _, _), traj = jax.lax.scan(step, carry0, None, cfg.num_steps)
-    last_value = s.model.apply({"params": params}, env.obs, table, method=ActorCritic.value)
-    boot_value = s.model.apply({"params": params}, boot_obs, table, method=ActorCritic.value)
+    boot0 = (runner.env.obs, runner.memory)
+    carry0 = (runner.env, runner.ep_return, runner.ep_length, boot0, runner.teacher_memory, runner.memory, k_roll)
+    (env, ep_return, ep_length, (boot_obs, boot_memory), memory, core_memory, _), traj = jax.lax.scan(
+        step, carry0, None, cfg.num_steps
+    )
+    if core:
+        last_value, boot_value = act(env.obs, core_memory)[1], act(boot_obs, boot_memory)[1]
+    else:
+        last_value = s.model.apply({"params": params}, env.obs, table, method=ActorCritic.value)
+        boot_value = s.model.apply({"params": params}, boot_obs, table, method=ActorCritic.value)
     _, returns = gae(traj.reward, traj.value, traj.terminated, traj.truncated, boot_value, last_value,
                      cfg.gamma, cfg.gae_lambda)  # fmt: skip
-    runner, stats = _record_episodes(runner.replace(env=env, ep_return=ep_return, ep_length=ep_length, key=key), traj)
+    runner = runner.replace(env=env, ep_return=ep_return, ep_length=ep_length, key=key, memory=core_memory,
+                            teacher_memory=memory)  # fmt: skip
+    runner, stats = _record_episodes(runner, traj)
     agrees = jnp.take_along_axis(traj.allowed, traj.learner_action[..., None], axis=-1)[..., 0]
     stats.update(oracle_prob=beta, learner_agreement=agrees.mean(), imitated=traj.imitated.mean())
     return runner, traj, returns, stats
@@ -184,9 +209,17 @@ def imitation_loss(logits: jax.Array, label: jax.Array, allowed: jax.Array, targ
 
 
 def _loss(s: UpdateSetup, params, mb):
-    obs, label, allowed, imitated, returns = mb
+    """Imitation and value regression on a minibatch of samples, or with a core of whole rollouts (T, b),
+    replayed from their starting memory (as PPO's `_sequence_loss`)."""
     cfg = s.cfg
-    pi, value = s.model.apply({"params": params}, obs, s.mission_table(params))
+    if cfg.network.core:
+        obs, label, allowed, imitated, returns, core_memory, ended = mb
+        pi, value = s.model.apply({"params": params}, obs, core_memory[0], ended, s.mission_table(params),
+                                  method=ActorCritic.sequence)  # fmt: skip
+        label, allowed, imitated, returns = (x.reshape((-1,) + x.shape[2:]) for x in (label, allowed, imitated, returns))
+    else:
+        obs, label, allowed, imitated, returns = mb
+        pi, value = s.model.apply({"params": params}, obs, s.mission_table(params))
     weight = imitated.astype(jnp.float32)
     count = jnp.maximum(weight.sum(), 1.0)
     ce = (weight * imitation_loss(pi.logits, label, allowed, cfg.target, cfg.label_smoothing)).sum() / count
@@ -198,7 +231,11 @@ def _loss(s: UpdateSetup, params, mb):
 def learn(s: UpdateSetup, runner: Runner, traj: Labelled, returns):
     """num_epochs x num_minibatches Adam steps of cross-entropy to the oracle's labels -> (runner, metrics)."""
     cfg = s.cfg
-    batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), (traj.obs, traj.label, traj.allowed, traj.imitated, returns))
+    batch = (traj.obs, traj.label, traj.allowed, traj.imitated, returns)
+    if cfg.network.core:  # whole rollouts, minibatches of envs (`epoch_minibatches`)
+        batch = batch + (traj.core_memory, traj.terminated | traj.truncated)
+    else:
+        batch = jax.tree.map(lambda x: x.reshape((cfg.batch_size,) + x.shape[2:]), batch)
     batch = jax.tree.map(lambda x: s.constrain(x, P()), batch)  # as PPO's learn: one all-gather per update
 
     def minibatch_step(carry, mb):
@@ -209,9 +246,7 @@ def learn(s: UpdateSetup, runner: Runner, traj: Labelled, returns):
                                                                         grad_norm=optax.global_norm(grads))
 
     def epoch(carry, key):
-        perm = shuffled_indices(key, cfg.batch_size).reshape(cfg.num_minibatches, cfg.minibatch_size)
-        perm = s.constrain(perm, P(None, "data"))
-        return jax.lax.scan(minibatch_step, carry, jax.tree.map(lambda x: s.constrain(x[perm], P(None, "data")), batch))
+        return jax.lax.scan(minibatch_step, carry, epoch_minibatches(s, key, batch))
 
     key, k_epochs = jax.random.split(runner.key)
     (params, opt_state), losses = jax.lax.scan(
@@ -239,6 +274,12 @@ class ImitationFunctions(PPOFunctions):
         self.rollout = functools.partial(rollout, setup)
         self.learn = functools.partial(learn, setup)
         self.update = functools.partial(update, setup)
+
+    def init_runner(self, key, params=None, opt_state=None, update=0) -> Runner:
+        """PPO's runner, plus the teacher's memory of every env (nothing seen yet), carried across rollouts."""
+        runner = super().init_runner(key, params, opt_state, update)
+        fresh = initial_memory(teacher_window(self.cfg))
+        return runner.replace(teacher_memory=jnp.broadcast_to(fresh, (self.cfg.num_envs, *fresh.shape)))
 
 
 @functools.lru_cache(maxsize=8)

@@ -47,6 +47,7 @@ class Runner:
     recent_count: jax.Array  # () how many of the RECENT slots are filled
     update: jax.Array  # () int32, updates done so far
     memory: object = ()  # (num_envs, core) the recurrent core's memory entering the next step; () without a core
+    teacher_memory: object = ()  # (num_envs, ...) what an imitation teacher has seen (train/imitate.py); () in PPO
 
 
 @struct.dataclass
@@ -66,7 +67,7 @@ class Transition:
 def runner_shardings(runner: Runner, mesh: Mesh) -> Runner:
     """Env-axis leaves split over the mesh's "data" axis; everything else replicated."""
     data, rep = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
-    env_axis = {"env", "ep_return", "ep_length", "memory"}
+    env_axis = {"env", "ep_return", "ep_length", "memory", "teacher_memory"}
     return Runner(
         **{
             f.name: jax.tree.map(lambda _: data if f.name in env_axis else rep, getattr(runner, f.name))
@@ -259,6 +260,20 @@ def _sequence_loss(s: UpdateSetup, params, mb, hp):
     return ppo_loss(pi.log_prob(action.reshape(-1)), pi.entropy(), value, *flat, hp)
 
 
+def epoch_minibatches(s: UpdateSetup, key, batch):
+    """One epoch's shuffled minibatches of `batch`: samples (B, ...) -> (minibatches, B / minibatches, ...), or
+    with a recurrent core whole rollouts (T, E, ...) -> (minibatches, T, E / minibatches, ...), a minibatch
+    being some envs' every step. The permutation's indices are sharded like the minibatches, so each device
+    gathers only its own rows (sharding the gathered output instead gathers all, then slices)."""
+    cfg = s.cfg
+    if cfg.network.core:
+        perm = s.constrain(shuffled_indices(key, cfg.num_envs).reshape(cfg.num_minibatches, -1), P(None, "data"))
+        return jax.tree.map(lambda x: s.constrain(jnp.moveaxis(x[:, perm], 1, 0), P(None, None, "data")), batch)
+    perm = shuffled_indices(key, cfg.batch_size).reshape(cfg.num_minibatches, cfg.minibatch_size)
+    perm = s.constrain(perm, P(None, "data"))
+    return jax.tree.map(lambda x: s.constrain(x[perm], P(None, "data")), batch)
+
+
 def learn(s: UpdateSetup, runner: Runner, traj: Transition, advantages, returns, hp: Hyperparams | None = None):
     """num_epochs x num_minibatches Adam steps on the flattened rollout -> (runner, metrics).
     With a recurrent core the minibatches are envs, each with its whole rollout (`_sequence_loss`)."""
@@ -280,24 +295,15 @@ def learn(s: UpdateSetup, runner: Runner, traj: Transition, advantages, returns,
         params = optax.apply_updates(params, updates)
         return (params, opt_state), dict(aux, total_loss=total, grad_norm=optax.global_norm(grads))
 
-    # the shuffle mixes all envs, so every device needs the whole rollout (one all-gather per
-    # update); with the permutation's indices sharded like the minibatches, each device then
-    # gathers only its own rows (sharding the gathered output instead gathers all, then slices)
+    # the shuffle mixes all envs, so every device needs the whole rollout (one all-gather per update)
     batch = jax.tree.map(lambda x: s.constrain(x, P()), batch)
 
     def epoch(carry, key):
-        if core:  # (T, E, ...) -> (minibatches, T, E / minibatches, ...): a minibatch is some envs' whole rollouts
-            perm = s.constrain(shuffled_indices(key, cfg.num_envs).reshape(cfg.num_minibatches, -1), P(None, "data"))
-            mbs = jax.tree.map(lambda x: s.constrain(jnp.moveaxis(x[:, perm], 1, 0), P(None, None, "data")), batch)
-            adv = mbs[4].reshape(cfg.num_minibatches, -1)
-            mbs = mbs[:4] + (normalize_advantages(adv, hp).reshape(mbs[4].shape),) + mbs[5:]
-            return jax.lax.scan(minibatch_step, carry, mbs)
-        perm = shuffled_indices(key, cfg.batch_size).reshape(cfg.num_minibatches, cfg.minibatch_size)
-        perm = s.constrain(perm, P(None, "data"))
-        obs, action, log_prob, value, adv, ret = jax.tree.map(lambda x: s.constrain(x[perm], P(None, "data")), batch)
+        mbs = epoch_minibatches(s, key, batch)
         # every minibatch's advantages normalised here, not in the loss: see normalize_advantages
-        minibatches = (obs, action, log_prob, value, normalize_advantages(adv, hp), ret)
-        return jax.lax.scan(minibatch_step, carry, minibatches)
+        adv = mbs[4].reshape(cfg.num_minibatches, -1)
+        mbs = mbs[:4] + (normalize_advantages(adv, hp).reshape(mbs[4].shape),) + mbs[5:]
+        return jax.lax.scan(minibatch_step, carry, mbs)
 
     key, k_epochs = jax.random.split(runner.key)
     (params, opt_state), losses = jax.lax.scan(
