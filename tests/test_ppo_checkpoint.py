@@ -207,6 +207,13 @@ def test_init_from_a_shorter_frame_stack_widens_it_and_nothing_else(tmp_path, st
     assert_same_tree(same, params)
     _, scanned = _init_params_from(tmp_path / "run", NetworkConfig(mission_gru="scan"))  # the same parameters
     assert_same_tree(scanned, params)
+    # a recurrent core added: zero rows for its output in the heads' first layers, every other parameter as it was
+    _, cored = _init_params_from(tmp_path / "run", NetworkConfig(frames=8, core=16))
+    kernel = cored["actor"]["Dense_0"]["kernel"]
+    assert kernel.shape[0] == params["actor"]["Dense_0"]["kernel"].shape[0] + 16 and not np.asarray(kernel[-16:]).any()
+    assert_same_tree({k: v for k, v in cored.items() if k not in ("core", "actor", "critic")},
+                     {k: v for k, v in widen_frames(params, 4, 8).items() if k not in ("actor", "critic")})
+    assert cored["core"]["w_i"].shape == (NetworkConfig(frames=8).features, 3 * 16)
     with pytest.raises(ckpt.CheckpointError, match="can only be widened"):
         _init_params_from(tmp_path / "run", NetworkConfig(frames=2))
     with pytest.raises(ckpt.CheckpointError, match="differs from this run's$"):

@@ -23,9 +23,9 @@ def random_obs(key, shape):
     """Stacked observations of leading shape `shape` with random cells, directions and missions."""
     k1, k2, k3 = jax.random.split(key, 3)
     obs = dummy_obs(int(np.prod(shape)))
-    obs = obs.replace(image=jax.random.randint(k1, obs.image.shape, 0, 6).astype(jnp.uint8),
-                       direction=jax.nn.one_hot(jax.random.randint(k2, obs.direction.shape[:2], 0, 4), 4, dtype=jnp.uint8),
-                       mission_id=jax.random.randint(k3, obs.mission_id.shape, 0, 55))  # fmt: skip
+    direction = jax.nn.one_hot(jax.random.randint(k2, obs.direction.shape[:2], 0, 4), 4, dtype=jnp.uint8)
+    obs = obs.replace(image=jax.random.randint(k1, obs.image.shape, 0, 6).astype(jnp.uint8), direction=direction,
+                      mission_id=jax.random.randint(k3, obs.mission_id.shape, 0, 55))
     return jax.tree.map(lambda x: x.reshape(tuple(shape) + x.shape[1:]), obs)
 
 

@@ -175,8 +175,8 @@ def rollout(s: UpdateSetup, runner: Runner):
         ended = terminated | truncated
         memory = jnp.where(ended[:, None, None, None], fresh, memory)
         core_memory = next_memory(core_out, ended) if core else ()
-        carry = (env_next, jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length), boot, memory, core_memory, key)
-        return carry, rec
+        ep_return, ep_length = jnp.where(ended, 0.0, ep_return), jnp.where(ended, 0, ep_length)
+        return (env_next, ep_return, ep_length, boot, memory, core_memory, key), rec
 
     key, k_roll = jax.random.split(runner.key)
     boot0 = (runner.env.obs, runner.memory)
@@ -216,7 +216,8 @@ def _loss(s: UpdateSetup, params, mb):
         obs, label, allowed, imitated, returns, core_memory, ended = mb
         pi, value = s.model.apply({"params": params}, obs, core_memory[0], ended, s.mission_table(params),
                                   method=ActorCritic.sequence)  # fmt: skip
-        label, allowed, imitated, returns = (x.reshape((-1,) + x.shape[2:]) for x in (label, allowed, imitated, returns))
+        flat = (x.reshape((-1,) + x.shape[2:]) for x in (label, allowed, imitated, returns))
+        label, allowed, imitated, returns = flat
     else:
         obs, label, allowed, imitated, returns = mb
         pi, value = s.model.apply({"params": params}, obs, s.mission_table(params))

@@ -296,8 +296,9 @@ class ActorCritic(nn.Module):
 
     def _memory_heads(self, features: jax.Array, memory_out: jax.Array):
         """(Categorical, value) of the heads over [features, memory_out]."""
-        kernel, bias = (layers := side_by_side(self.actor(), self.critic()))[0]
-        out = mlp(layers, features @ kernel[: self.config.features] + memory_out @ kernel[self.config.features :] + bias)
+        layers, n = side_by_side(self.actor(), self.critic()), self.config.features
+        kernel, bias = layers[0]
+        out = mlp(layers, features @ kernel[:n] + memory_out @ kernel[n:] + bias)
         return Categorical.from_logits(out[:, :-1]), out[:, -1]
 
     def recurrent(self, obs: StackedObservation, memory: jax.Array, table: jax.Array | None = None):
@@ -383,8 +384,8 @@ def add_core(params, network: NetworkConfig, key: jax.Array):
     out = dict(params, core=fresh["core"])
     for head in ("actor", "critic"):
         first = params[head]["Dense_0"]
-        kernel = jnp.concatenate([first["kernel"], jnp.zeros((network.core, first["kernel"].shape[1]), first["kernel"].dtype)])
-        out[head] = dict(params[head], Dense_0=dict(first, kernel=kernel))
+        zeros = jnp.zeros((network.core, first["kernel"].shape[1]), first["kernel"].dtype)
+        out[head] = dict(params[head], Dense_0=dict(first, kernel=jnp.concatenate([first["kernel"], zeros])))
     return out
 
 

@@ -204,7 +204,9 @@ def rollout(s: UpdateSetup, runner: Runner, hp: Hyperparams | None = None):
 
     key, k_roll = jax.random.split(runner.key)
     carry0 = (runner.env, runner.ep_return, runner.ep_length, (runner.env.obs, runner.memory), runner.memory, k_roll)
-    (env, ep_return, ep_length, (boot_obs, boot_memory), memory, _), traj = jax.lax.scan(step, carry0, None, s.cfg.num_steps)
+    (env, ep_return, ep_length, (boot_obs, boot_memory), memory, _), traj = jax.lax.scan(
+        step, carry0, None, s.cfg.num_steps
+    )
 
     if core:
         last_value = act(env.obs, memory)[1]

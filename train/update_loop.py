@@ -185,7 +185,8 @@ def train(
     mesh = make_mesh(num_devices)
     n_dev = mesh.devices.size
     if cfg.network.core and (cfg.num_envs // cfg.num_minibatches) % n_dev:
-        raise ValueError(f"a recurrent core's minibatch of {cfg.num_envs // cfg.num_minibatches} envs must divide over {n_dev} devices")
+        raise ValueError(f"a recurrent core's minibatch of {cfg.num_envs // cfg.num_minibatches} envs must divide "
+                         f"over {n_dev} devices")  # fmt: skip
     if cfg.num_envs % n_dev or cfg.minibatch_size % n_dev:
         raise ValueError(f"num_envs ({cfg.num_envs}) and the minibatch ({cfg.minibatch_size}) must divide over {n_dev} devices")
     if updates_per_call < 1:
