@@ -128,9 +128,12 @@ def test_imitation_replays_its_rollout_and_the_teacher_remembers_across_rollouts
                                       method=ActorCritic.sequence)  # fmt: skip
     np.testing.assert_allclose(value, traj.value.reshape(-1), atol=1e-5)
     np.testing.assert_array_equal(jnp.argmax(pi.logits, -1), traj.learner_action.reshape(-1))  # greedy learner
-    # an env whose episode goes on past the rollout keeps what its teacher saw (memory carried, not reset)
-    seen = np.asarray(after.teacher_memory).reshape(8, -1).any(-1)
-    running = ~ended.any(0)
-    assert seen[running].all()
+    # an env whose episode goes on past the rollout keeps what its teacher saw: the next rollout starts from it
+    rollout = jax.jit(fns.rollout)
+    again, traj2, _, _ = rollout(after)
+    running = ~ended.any(0) & ~np.asarray(traj2.terminated | traj2.truncated).any(0)
+    first, second = (np.asarray(r.teacher_memory).reshape(8, -1) for r in (after, again))
+    assert running.any() and first[running].any(-1).all()
+    assert (second[running] >= first[running]).all()  # every cell seen in the first rollout is still remembered
     runner, metrics = jax.jit(fns.update)(after)
     assert np.isfinite(float(metrics["total_loss"]))
