@@ -4,6 +4,8 @@ trained; PPO's update replays its own rollout exactly; and a checkpoint with a c
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,12 +13,12 @@ import pytest
 from tiny_nets import TINY_NET
 
 from train.executors import model_policy, stateful
-from train.network import ActorCritic, NetworkConfig, add_core, dummy_obs, init_params
+from train.network import ActorCritic, add_core, dummy_obs, init_params
 from train.ppo_config import PPOConfig
 from train.ppo_update import make_update
 from train.recurrent_core import next_memory
 
-CORE_NET = NetworkConfig(**{**TINY_NET.to_dict(), "core": 8, "conv_features": (4, 4, 4), "hidden": (16,)})
+CORE_NET = dataclasses.replace(TINY_NET, core=8)
 
 
 def random_obs(key, shape):
@@ -60,7 +62,7 @@ def test_a_sequence_is_its_steps_with_the_memory_reset_where_an_episode_ended(co
 
 def test_a_core_added_to_a_network_changes_nothing_until_trained(core_model):
     model, _ = core_model
-    plain = NetworkConfig(**{**CORE_NET.to_dict(), "core": 0})
+    plain = dataclasses.replace(CORE_NET, core=0)
     plain_model, plain_params = init_params(jax.random.key(3), plain)
     params = add_core(plain_params, CORE_NET, jax.random.key(4))
     obs = random_obs(jax.random.key(5), (5,))

@@ -136,8 +136,7 @@ def _init_params_from(path, network: NetworkConfig, key: jax.Array | None = None
     source = ckpt.load(peek.path, params_like=like)
     params = widen_frames(source.params, source_network.frames, network.frames)
     if adds_core:
-        params = add_core(params, dataclasses.replace(source_network, frames=network.frames, core=network.core),
-                            jax.random.key(0) if key is None else key)
+        params = add_core(params, network, jax.random.key(0) if key is None else key)
     try:
         return source, rescale_view(params, source_network.view_scale, network.view_scale)
     except ValueError as e:  # e.g. from colour-onehot, which has no exact conversion
