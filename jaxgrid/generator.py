@@ -147,17 +147,28 @@ def _sample_layout(key: jax.Array, params: EnvParams):
     """One candidate layout and whether it is acceptable.
 
     All randomness is drawn up front in two calls (one Gumbel row per cell placement,
-    one vector of uniforms for the scalar choices): that keeps the program small,
-    which matters because every PPO run and test compiles it.
+    one vector of uniforms for the scalar choices), and each run of placements of one
+    kind (doors, keys, random objects, decoys) is a `lax.scan` over its slots: that
+    keeps the program small, which matters because every PPO run and test compiles it.
     """
     k_cells, k_misc = jax.random.split(key)
-    cell_noise = iter(jax.random.gumbel(k_cells, (N_CELL_PICKS + 2, N_CELLS)))
-    uniforms = iter(jax.random.uniform(k_misc, (N_UNIFORMS,)))
+    cell_noise = jax.random.gumbel(k_cells, (N_CELL_PICKS + 2, N_CELLS))
+    uniforms = jax.random.uniform(k_misc, (N_UNIFORMS,))
+    drawn_rows = iter(range(N_CELL_PICKS + 2))
+    drawn_uniforms = [0]
+
+    def noise_rows(count=None):
+        """The next Gumbel row (or `count` rows), in drawing order."""
+        first = next(drawn_rows)
+        for _ in range((count or 1) - 1):
+            next(drawn_rows)
+        return cell_noise[first] if count is None else cell_noise[first : first + count]
 
     def u(shape=()):
-        size = int(np.prod(shape))
-        values = jnp.stack([next(uniforms) for _ in range(size)]) if size > 1 else next(uniforms)
-        return values.reshape(shape)
+        """The next uniforms, in drawing order."""
+        size, first = int(np.prod(shape)), drawn_uniforms[0]
+        drawn_uniforms[0] += size
+        return uniforms[first : first + size].reshape(shape)
 
     room_counts = jnp.array(params.room_counts, jnp.int32)
     n_rooms = room_counts[_index(u(), len(params.room_counts))]
@@ -180,42 +191,40 @@ def _sample_layout(key: jax.Array, params: EnvParams):
         is_open = jnp.zeros(MAX_DOORS, bool)
     key_in_box = u((MAX_DOORS,)) < params.p_key_in_box
     door_state = jnp.where(locked, DOOR_LOCKED, jnp.where(is_open, DOOR_OPEN, DOOR_CLOSED))
-    for d in range(MAX_DOORS):
-        cell = jnp.stack([DOOR, colours[d], door_state[d]]).astype(jnp.uint8)
-        grid = _put(grid, door_pos[d], cell, door_valid[d])
+
+    def place_door(grid, door):
+        pos, colour, state, valid = door
+        return _put(grid, pos, jnp.stack([DOOR, colour, state]).astype(jnp.uint8), valid), None
+
+    grid, _ = jax.lax.scan(place_door, grid, (door_pos, colours[:MAX_DOORS], door_state, door_valid))
     near_door = _neighbours_any(grid[..., 0] == DOOR)
 
-    def free_cells():
-        return grid[..., 0] == EMPTY
-
     # --- Goal: anywhere free, not next to a door. ---
-    goal_pos, has = _pick_cell(next(cell_noise), free_cells() & ~near_door)
+    goal_pos, has = _pick_cell(noise_rows(), (grid[..., 0] == EMPTY) & ~near_door)
     ok &= has
     grid = _put(grid, goal_pos, jnp.array([GOAL, GREEN, 0], jnp.uint8), True)
     goal_room = room_map[goal_pos[0], goal_pos[1]]
 
     # --- Agent: anywhere free, random direction (no door rule, as MiniGrid's place_agent). ---
-    agent_pos, has = _pick_cell(next(cell_noise), free_cells())
+    agent_pos, has = _pick_cell(noise_rows(), grid[..., 0] == EMPTY)
     ok &= has
     agent_dir = _index(u(), 4)
     agent_room = room_map[agent_pos[0], agent_pos[1]]
     agent_cell = jnp.zeros((GRID_SIZE, GRID_SIZE), bool).at[agent_pos[0], agent_pos[1]].set(True)
 
-    def placeable(room):
-        return free_cells() & ~near_door & ~agent_cell & (room_map == room)
+    def placeable(grid, room):
+        return (grid[..., 0] == EMPTY) & ~near_door & ~agent_cell & (room_map == room)
 
     # --- Keys for locked doors, highest door index first (the original's order). ---
-    box_contents = jnp.zeros((GRID_SIZE, GRID_SIZE), jnp.uint8)
-    listed = jnp.zeros((MAX_LISTED, 2), jnp.uint8)
-    listed_hidden = jnp.zeros(MAX_LISTED, bool)
-    keys_in_room = jnp.zeros(MAX_ROOMS, jnp.int32)
-    for i, d in enumerate(reversed(range(MAX_DOORS))):
+    def place_key(carry, slot):
+        grid, box_contents, listed, keys_in_room, ok = carry
+        i, noise = slot
+        d = MAX_DOORS - 1 - i
         room = jnp.asarray(KEY_ROOM_T)[t, jnp.maximum(agent_room, 0), d]
         need = locked[d] & (room >= 0)
-        pos, has = _pick_cell(next(cell_noise), placeable(room))
+        pos, has = _pick_cell(noise, placeable(grid, room))
         ok &= has | ~need
-        colour = colours[d]
-        boxed = key_in_box[d]
+        colour, boxed = colours[d], key_in_box[d]
         cell = jnp.stack([jnp.where(boxed, BOX, KEY), colour, 0]).astype(jnp.uint8)
         grid = _put(grid, pos, cell, need)
         box_contents = box_contents.at[pos[0], pos[1]].set(
@@ -223,8 +232,14 @@ def _sample_layout(key: jax.Array, params: EnvParams):
         )
         listed = listed.at[2 * i].set(jnp.where(need, cell[:2], 0))
         listed = listed.at[2 * i + 1].set(jnp.where(need & boxed, jnp.stack([KEY, colour]).astype(jnp.uint8), 0))
-        listed_hidden = listed_hidden.at[2 * i + 1].set(True)
         keys_in_room = keys_in_room.at[jnp.maximum(room, 0)].add(need.astype(jnp.int32))
+        return (grid, box_contents, listed, keys_in_room, ok), None
+
+    key_carry = (grid, jnp.zeros((GRID_SIZE, GRID_SIZE), jnp.uint8), jnp.zeros((MAX_LISTED, 2), jnp.uint8),
+                 jnp.zeros(MAX_ROOMS, jnp.int32), ok)  # fmt: skip
+    key_slots = (jnp.arange(MAX_DOORS), noise_rows(MAX_DOORS))
+    (grid, box_contents, listed, keys_in_room, ok), _ = jax.lax.scan(place_key, key_carry, key_slots)
+    listed_hidden = jnp.zeros(MAX_LISTED, bool).at[1:KEY_SLOTS:2].set(True)  # each door's hidden-key slot
     listed = listed.at[GOAL_SLOT].set(jnp.array([GOAL, GREEN], jnp.uint8))
 
     # --- Random objects: unique (type, colour) from the pool, room by room. ---
@@ -238,29 +253,41 @@ def _sample_layout(key: jax.Array, params: EnvParams):
     removed = ((jnp.asarray(POOL_TYPE_T) == KEY) & locked_colour[pool_colour]) | (
         (jnp.asarray(POOL_TYPE_T) == BOX) & boxed_colour[pool_colour]
     )
-    scores = next(cell_noise)[:NUM_POOL] + jnp.where(removed, -jnp.inf, 0.0)
+    scores = noise_rows()[:NUM_POOL] + jnp.where(removed, -jnp.inf, 0.0)
     _, drawn = jax.lax.top_k(scores, MAX_RANDOM_OBJECTS)
-    for s in range(MAX_RANDOM_OBJECTS):
+
+    def place_object(carry, slot):
+        grid, listed, ok = carry
+        s, noise, pool_index = slot
         active = s < cum[-1]
-        room = jnp.sum(cum <= s)
-        pos, has = _pick_cell(next(cell_noise), placeable(room))
+        pos, has = _pick_cell(noise, placeable(grid, jnp.sum(cum <= s)))
         ok &= has | ~active
-        cell = jnp.stack([jnp.asarray(POOL_TYPE_T)[drawn[s]], jnp.asarray(POOL_COLOUR_T)[drawn[s]], 0]).astype(
-            jnp.uint8
-        )
+        cell = jnp.stack([jnp.asarray(POOL_TYPE_T)[pool_index], jnp.asarray(POOL_COLOUR_T)[pool_index], 0])
+        cell = cell.astype(jnp.uint8)
         grid = _put(grid, pos, cell, active)
         listed = listed.at[RANDOM_SLOT + s].set(jnp.where(active, cell[:2], 0))
+        return (grid, listed, ok), None
+
+    object_slots = (jnp.arange(MAX_RANDOM_OBJECTS), noise_rows(MAX_RANDOM_OBJECTS), drawn)
+    (grid, listed, ok), _ = jax.lax.scan(place_object, (grid, listed, ok), object_slots)
 
     # --- Locked decoy doors inside rooms, in colours no between-room door uses. ---
     if params.decoy_doors:
         n_decoys = jnp.minimum(n_rooms, NUM_COLOURS - n_doors)
         room_order = jnp.argsort(-(u((MAX_ROOMS,)) + (rooms < n_rooms)))
-        for j in range(MAX_ROOMS):
+
+        def place_decoy(carry, slot):
+            grid, ok = carry
+            j, noise, room = slot
             active = j < n_decoys
-            pos, has = _pick_cell(next(cell_noise), placeable(room_order[j]))
+            pos, has = _pick_cell(noise, placeable(grid, room))
             ok &= has | ~active
             colour = colours[jnp.minimum(n_doors + j, NUM_COLOURS - 1)]
             grid = _put(grid, pos, jnp.stack([DOOR, colour, DOOR_LOCKED]).astype(jnp.uint8), active)
+            return (grid, ok), None
+
+        decoy_slots = (jnp.arange(MAX_ROOMS), noise_rows(MAX_ROOMS), room_order)
+        (grid, ok), _ = jax.lax.scan(place_decoy, (grid, ok), decoy_slots)
 
     # --- Subtask: a uniform kind, then a uniform eligible target of that kind. ---
     kind_ids = jnp.array([KIND_NAMES.index(s) for s in params.subtasks], jnp.int32)
@@ -274,7 +301,7 @@ def _sample_layout(key: jax.Array, params: EnvParams):
         allowed = jnp.isin(cand_type, jnp.array(KIND_TARGET_TYPES[k]))
         eligible_by_kind.append(present & allowed & (unlocked | (k != 1)))  # no keyless toggle of locked doors
     eligible = jnp.stack(eligible_by_kind + [jnp.zeros_like(present)])[kind]
-    target = jnp.argmax(jnp.where(eligible, next(cell_noise)[: eligible.shape[0]], -jnp.inf))
+    target = jnp.argmax(jnp.where(eligible, noise_rows()[: eligible.shape[0]], -jnp.inf))
     lookup = jnp.asarray(MISSION_LOOKUP)
     mission = jnp.where(
         kind == GOTO_GOAL, lookup[GOTO_GOAL, GOAL, 0], lookup[kind, cand_type[target], cand_colour[target]]
