@@ -2,7 +2,7 @@
 of `jax.vmap(generate)`, side by side in one process.
 
     python benchmarks/generator_ab.py --baseline HEAD~1                 # task all and complex, 5 rounds
-    XLA_FLAGS=--xla_backend_optimization_level=0 python benchmarks/generator_ab.py --baseline HEAD~1   # as the tests compile
+    XLA_FLAGS=--xla_backend_optimization_level=0 python benchmarks/generator_ab.py --baseline HEAD~1  # tests' level
 
 Every trainer, eval loop and test compiles the generator (in the layout pool's refresh and in the eval layouts), so
 its compile time is a share of the test suite's time, and its run time a share of PPO's pool refresh. Each round
@@ -32,7 +32,8 @@ from jaxgrid.params import params_for_task  # noqa: E402
 
 
 def _compile(module, params, layouts: int):
-    batched = jax.jit(lambda keys: jax.vmap(lambda k: module.generate(k, params))(keys))  # a new function: compiled afresh
+    # a new function each call, so it is compiled afresh
+    batched = jax.jit(lambda keys: jax.vmap(lambda k: module.generate(k, params))(keys))
     keys = jax.random.split(jax.random.key(0), layouts)
     t0 = time.perf_counter()
     compiled = batched.lower(keys).compile()
@@ -51,7 +52,7 @@ def _run(compiled, layouts: int, calls: int, seed: int):
     return statistics.median(times), grids
 
 
-def compare(baseline_ref: str, tasks=("all", "complex"), rounds: int = 5, layouts: int = 1024, calls: int = 10) -> list[dict]:
+def compare(baseline_ref: str, tasks=("all", "complex"), rounds=5, layouts=1024, calls=10) -> list[dict]:
     """One record per (task, version), baseline first: median compile seconds and layouts/s, ratios to the baseline."""
     versions = {baseline_ref: load_at(baseline_ref, ("jaxgrid/generator.py",)), "working tree": current}
     records = []

@@ -162,13 +162,13 @@ def _sample_layout(key: jax.Array, params: EnvParams):
         first = next(drawn_rows)
         for _ in range((count or 1) - 1):
             next(drawn_rows)
-        return cell_noise[first] if count is None else cell_noise[first : first + count]
+        return cell_noise[first] if count is None else cell_noise[first:first + count]
 
     def u(shape=()):
         """The next uniforms, in drawing order."""
         size, first = int(np.prod(shape)), drawn_uniforms[0]
         drawn_uniforms[0] += size
-        return uniforms[first : first + size].reshape(shape)
+        return uniforms[first:first + size].reshape(shape)
 
     room_counts = jnp.array(params.room_counts, jnp.int32)
     n_rooms = room_counts[_index(u(), len(params.room_counts))]
