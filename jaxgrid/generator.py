@@ -154,21 +154,22 @@ def _sample_layout(key: jax.Array, params: EnvParams):
     k_cells, k_misc = jax.random.split(key)
     cell_noise = jax.random.gumbel(k_cells, (N_CELL_PICKS + 2, N_CELLS))
     uniforms = jax.random.uniform(k_misc, (N_UNIFORMS,))
-    drawn_rows = iter(range(N_CELL_PICKS + 2))
-    drawn_uniforms = [0]
+    used = {"rows": 0, "uniforms": 0}  # how much of each draw the placements so far have taken
+
+    def take(name: str, values: jax.Array, count: int) -> jax.Array:
+        first = used[name]
+        used[name] += count
+        assert used[name] <= values.shape[0], f"more {name} taken than drawn: raise N_CELL_PICKS or N_UNIFORMS"
+        return values[first:first + count]
 
     def noise_rows(count=None):
-        """The next Gumbel row (or `count` rows), in drawing order."""
-        first = next(drawn_rows)
-        for _ in range((count or 1) - 1):
-            next(drawn_rows)
-        return cell_noise[first] if count is None else cell_noise[first:first + count]
+        """The next Gumbel row (or the next `count` rows)."""
+        rows = take("rows", cell_noise, count or 1)
+        return rows[0] if count is None else rows
 
     def u(shape=()):
-        """The next uniforms, in drawing order."""
-        size, first = int(np.prod(shape)), drawn_uniforms[0]
-        drawn_uniforms[0] += size
-        return uniforms[first:first + size].reshape(shape)
+        """The next uniforms, as `shape`."""
+        return take("uniforms", uniforms, int(np.prod(shape))).reshape(shape)
 
     room_counts = jnp.array(params.room_counts, jnp.int32)
     n_rooms = room_counts[_index(u(), len(params.room_counts))]
