@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections import deque
 
+import jax
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -194,3 +196,18 @@ def test_distributions_match_the_original():
     kinds = np.bincount(MISSION_KIND[weighted.mission_id], minlength=4) / 960
     pickup, toggle = KIND_NAMES.index("pickup"), KIND_NAMES.index("toggle")
     assert abs(kinds[pickup] - 2 / 3) < 0.05 and abs(kinds[toggle] - 1 / 3) < 0.05
+
+
+# The layouts a seed draws are part of every committed number (the eval episodes are generated from fixed keys), so a
+# change to the generator must keep them bit for bit. Pinned: the first 16 hex digits of the sha256 of every field of
+# 48 layouts from seed 20261224, as drawn at 75f3cba and after the generator's placements became scans (42cbe1f).
+PINNED_DIGESTS = {"complex": "69665fb31b66cebb", "complex-decoys": "44b3c7603bfc01fa", "subtasks": "7b08be685d825c56"}
+
+
+@pytest.mark.slow  # one generator compile per config
+@pytest.mark.parametrize("config", sorted(CONFIGS))
+def test_a_seed_draws_the_pinned_layouts(config):
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(_generated(config, 20261224)):
+        digest.update(np.ascontiguousarray(leaf).tobytes())
+    assert digest.hexdigest()[:16] == PINNED_DIGESTS[config], "the generator draws other layouts than it did"
