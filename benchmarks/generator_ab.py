@@ -42,14 +42,13 @@ def _compile(module, params, layouts: int):
 
 def _run(compiled, layouts: int, calls: int, seed: int):
     """(seconds per batch, the last batch's grids)."""
-    times, grids = [], None
+    times = []
     for i in range(calls):
         keys = jax.random.split(jax.random.key(seed + i), layouts)
         t0 = time.perf_counter()
         state = jax.block_until_ready(compiled(keys))
         times.append(time.perf_counter() - t0)
-        grids = np.asarray(state.grid)
-    return statistics.median(times), grids
+    return statistics.median(times), np.asarray(state.grid)
 
 
 def compare(baseline_ref: str, tasks=("all", "complex"), rounds=5, layouts=1024, calls=10) -> list[dict]:
@@ -69,15 +68,13 @@ def compare(baseline_ref: str, tasks=("all", "complex"), rounds=5, layouts=1024,
                 batch_s[name].append(seconds)
             if not np.array_equal(*grids.values()):
                 raise SystemExit(f"the two versions drew different layouts for task {task}: not comparable")
-        base = None
-        for name in versions:
-            rec = dict(task=task, version=name, rounds=rounds, layouts=layouts, calls=calls,
-                       compile_s=statistics.median(compile_s[name]),
-                       layouts_per_s=layouts / statistics.median(batch_s[name]))  # fmt: skip
-            base = base or rec
-            rec["compile_x_baseline"] = rec["compile_s"] / base["compile_s"]
-            rec["speed_x_baseline"] = rec["layouts_per_s"] / base["layouts_per_s"]
-            records.append(rec)
+        rows = [dict(task=task, version=name, rounds=rounds, layouts=layouts, calls=calls,
+                     compile_s=statistics.median(compile_s[name]),
+                     layouts_per_s=layouts / statistics.median(batch_s[name])) for name in versions]  # fmt: skip
+        for rec in rows:  # the baseline first
+            rec["compile_x_baseline"] = rec["compile_s"] / rows[0]["compile_s"]
+            rec["speed_x_baseline"] = rec["layouts_per_s"] / rows[0]["layouts_per_s"]
+        records += rows
     return records
 
 

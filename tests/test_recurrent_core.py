@@ -124,14 +124,14 @@ def test_imitation_replays_its_rollout_and_the_teacher_remembers_across_rollouts
     fns = make_imitation(cfg)
     runner = fns.init_runner(jax.random.key(9))
     assert runner.teacher_memory.shape == (8, 1, 11, 11) and not np.asarray(runner.teacher_memory).any()
-    after, traj, _, _ = jax.jit(fns.rollout)(runner)
+    rollout = jax.jit(fns.rollout)
+    after, traj, _, _ = rollout(runner)
     ended = np.asarray(traj.terminated | traj.truncated)
     pi, value = fns.setup.model.apply({"params": runner.params}, traj.obs, traj.core_memory[0], ended,
                                       method=ActorCritic.sequence)  # fmt: skip
     np.testing.assert_allclose(value, traj.value.reshape(-1), atol=1e-5)
     np.testing.assert_array_equal(jnp.argmax(pi.logits, -1), traj.learner_action.reshape(-1))  # greedy learner
     # an env whose episode goes on past the rollout keeps what its teacher saw: the next rollout starts from it
-    rollout = jax.jit(fns.rollout)
     again, traj2, _, _ = rollout(after)
     running = ~ended.any(0) & ~np.asarray(traj2.terminated | traj2.truncated).any(0)
     first, second = (np.asarray(r.teacher_memory).reshape(8, -1) for r in (after, again))
