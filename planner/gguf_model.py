@@ -22,6 +22,8 @@ ne = [in, rank] and B with ne = [rank, out], as llama.cpp's loader checks.
 
 from __future__ import annotations
 
+import functools
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,6 +96,22 @@ def read_hparams(reader) -> HParams:
     )
 
 
+@functools.lru_cache(maxsize=4)
+def _cached_reader(path: str, identity: tuple):
+    import gguf
+
+    return gguf.GGUFReader(path)
+
+
+def open_reader(path: str | Path):
+    """A `gguf.GGUFReader` of the file, shared between calls while the file is unchanged (same inode, size and
+    modification time): building one parses every metadata field, a ~100k-entry tokenizer included (seconds), and
+    the tensors it maps are read-only views, so sharing it is safe."""
+    path = str(Path(path).resolve())
+    st = os.stat(path)
+    return _cached_reader(path, (st.st_ino, st.st_size, st.st_mtime_ns))
+
+
 def load_gguf(path: str | Path) -> tuple[HParams, dict]:
     """(HParams, params) of a llama-architecture GGUF file, every tensor dequantised to float32.
 
@@ -103,7 +121,7 @@ def load_gguf(path: str | Path) -> tuple[HParams, dict]:
     """
     import gguf
 
-    reader = gguf.GGUFReader(str(path))
+    reader = open_reader(path)
     hp = read_hparams(reader)
     if hp.arch != "llama":
         raise GGUFModelError(f"architecture {hp.arch!r} is not supported here (llama only)")
@@ -315,7 +333,7 @@ def read_lora_adapter(path: str | Path, hp: HParams) -> tuple[LoraSpec, dict]:
     """(LoraSpec, float32 LoRA params) of an adapter written by `write_lora_adapter` (contiguous upper layers)."""
     import gguf
 
-    reader = gguf.GGUFReader(str(path))
+    reader = open_reader(path)
     alpha = float(_field(reader, gguf.Keys.Adapter.LORA_ALPHA))
     by_target: dict[str, dict[int, dict]] = {}
     short = {name: s for s, name in LINEARS.items()}

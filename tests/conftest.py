@@ -5,11 +5,15 @@ import os
 import sys
 from pathlib import Path
 
-# XLA:CPU's LLVM backend at optimisation level 0: the suite compiles far more than it runs, and level 0 compiles
-# about twice as fast (docs/PERFORMANCE.md, "Test-suite time"). Set here, before JAX makes its CPU client, for the
-# session and the subprocesses that inherit the environment; a level already in XLA_FLAGS is kept.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
+# XLA:CPU compiling fast: the suite compiles far more than it runs. LLVM at optimisation level 0 compiles about twice
+# as fast, and the classic fusion emitters instead of the newer MLIR ones about twice as fast again, though the
+# programs then run slower (docs/PERFORMANCE.md, "Test-suite time" and "The tests without XLA's fusion emitters").
+# Set here, before JAX makes its CPU client, for the session and the subprocesses that inherit the environment; a
+# setting already in XLA_FLAGS is kept.
+FAST_COMPILE_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
+for _flag, _value in FAST_COMPILE_FLAGS.items():
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()
 
 import jax  # noqa: E402
 

@@ -26,7 +26,9 @@ def tiny_llama_gguf(path, source, n_layer: int = 4, n_embd: int = 64, n_ff: int 
     import gguf
     import numpy as np
 
-    reader = gguf.GGUFReader(str(source))
+    from planner.gguf_model import open_reader
+
+    reader = open_reader(source)  # shared with the other tests that read it
     shapes = {"llama.block_count": n_layer, "llama.embedding_length": n_embd, "llama.feed_forward_length": n_ff,
               "llama.attention.head_count": n_head, "llama.attention.head_count_kv": n_head_kv,
               "llama.rope.dimension_count": n_embd // n_head, "general.file_type": 0}  # fmt: skip

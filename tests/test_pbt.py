@@ -25,7 +25,8 @@ from train.pbt import CONTINUOUS, SEARCH_SPACE, Choice, Range
 from train.ppo import HYPER_FIELDS, Hyperparams, PPOConfig
 
 ROOT = Path(__file__).resolve().parent.parent
-FAST_XLA = "--xla_backend_optimization_level=0"  # halves XLA:CPU compile time; results are compared within one setting
+# the session's fast-compiling XLA flags (conftest.py); results are compared within one setting
+FAST_XLA = os.environ["XLA_FLAGS"]
 
 
 def _in_space(hps: Hyperparams):

@@ -87,3 +87,30 @@ def test_a_written_adapter_loads_switches_to_the_compact_prompt_and_changes_the_
     assert tuned.cache_key(text) != base.cache_key(text)
     result = tuned.plan(text)
     assert result.ok and result.steps[-1] == "go to goal"
+
+
+def test_a_gguf_reader_is_shared_until_its_file_changes(tmp_path):
+    gguf = pytest.importorskip("gguf")
+    import os
+
+    import numpy as np
+
+    from planner.gguf_model import open_reader
+
+    def write(value: int):  # written beside, then moved over: a new file where the path was
+        tmp = tmp_path / "next.gguf"
+        writer = gguf.GGUFWriter(str(tmp), "llama")
+        writer.add_uint32("test.value", value)
+        writer.add_tensor("t", np.full(4, value, np.float32))
+        for part in (writer.write_header_to_file, writer.write_kv_data_to_file, writer.write_tensors_to_file):
+            part()
+        writer.close()
+        os.replace(tmp, tmp_path / "m.gguf")
+
+    write(1)
+    first = open_reader(tmp_path / "m.gguf")
+    assert open_reader(str(tmp_path / "m.gguf")) is first  # the same file by another spelling: parsed once
+    write(2)
+    second = open_reader(tmp_path / "m.gguf")
+    assert second is not first and int(second.fields["test.value"].contents()) == 2
+    assert not second.tensors[0].data.flags.writeable  # what is shared cannot be changed by one caller

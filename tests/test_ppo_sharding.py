@@ -66,9 +66,9 @@ SCRIPT = textwrap.dedent(
 
 @pytest.mark.slow
 def test_two_device_update_equals_one_device():
-    # LLVM optimisation level 0 halves XLA:CPU compile time (both runs use it, so the comparison is fair);
-    # the persistent compilation cache makes reruns start in seconds
-    flags = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
+    # the session's fast-compiling XLA flags (conftest.py; both runs use them, so the comparison is fair), plus 2
+    # devices; the persistent compilation cache makes reruns start in seconds
+    flags = f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=2"
     env = dict(os.environ, XLA_FLAGS=flags, PYTHONPATH=str(ROOT))
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".cache" / "jax-tests"))
     args = [sys.executable, "-c", SCRIPT, json.dumps(TINY_NET.to_dict())]
