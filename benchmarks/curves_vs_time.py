@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 from pathlib import Path
 
@@ -24,6 +23,7 @@ if __package__ in (None, ""):  # `python benchmarks/curves_vs_time.py`: make the
 
 import numpy as np  # noqa: E402
 
+from benchmarks.records import write_json  # noqa: E402
 from train import curves  # noqa: E402
 
 EXIT_USAGE = 2
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
         print(f"{label:<{width}}" + "".join(f"{'-':>8}" if c is None else f"{c:>8.1f}" for c in cells))
     print(f"# wrote {out.with_suffix('.csv')} and {out.with_suffix('.png')}")
     if args.json:
-        Path(args.json).write_text(json.dumps(records, indent=1))
+        write_json(args.json, records)
     return 0
 
 

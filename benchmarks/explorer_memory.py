@@ -14,7 +14,6 @@ intervals (train/evaluate.py's `summarize`), greedy, 1000 episodes by default.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ if __package__ in (None, ""):  # `python benchmarks/explorer_memory.py`: make th
 import jax  # noqa: E402
 
 import jaxgrid  # noqa: E402
+from benchmarks.records import write_json  # noqa: E402
 from train.evaluate import EVAL_SEED, eval_keys, eval_layouts, run_episodes, summarize  # noqa: E402
 from train.executors import oracle_policy  # noqa: E402
 from train.explorer import explorer_policy  # noqa: E402
@@ -80,9 +80,7 @@ def main(argv=None) -> int:
     records = measure(args.tasks, args.windows, args.episodes, log=lambda m: print(f"# {m}", flush=True))
     print(format_table(records))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(records, indent=1))
-        print(f"# wrote {len(records)} records to {args.json}")
+        write_json(args.json, records)
     return 0
 
 

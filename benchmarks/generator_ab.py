@@ -14,7 +14,6 @@ layouts (checked on every batch), so a speed-up is never bought with a different
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -27,6 +26,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.ppo_ab import load_at  # noqa: E402
+from benchmarks.records import write_json  # noqa: E402
 from jaxgrid import generator as current  # noqa: E402
 from jaxgrid.params import params_for_task  # noqa: E402
 
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
         return 2
     print_table(records)
     if args.json:
-        Path(args.json).write_text(json.dumps(records, indent=1))
+        write_json(args.json, records)
     return 0
 
 

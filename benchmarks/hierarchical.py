@@ -54,7 +54,6 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -71,6 +70,7 @@ import numpy as np  # noqa: E402
 
 import jaxgrid  # noqa: E402
 from benchmarks.hierarchical_output import format_attribution, format_table_10, format_table_11, write_outputs  # noqa: E402
+from benchmarks.records import write_json  # noqa: E402
 from planner.symbolic import SymbolicPlanner  # noqa: E402
 from planner.verify import verify  # noqa: E402
 from train.evaluate import EVAL_SEED, eval_keys, eval_layouts, summarize  # noqa: E402
@@ -424,9 +424,7 @@ def main(argv=None) -> int:
         gifs = sum(p.suffix == ".gif" for p in written)
         print(f"\n# wrote {args.out}/episodes.csv, episodes.json and {gifs} GIFs under {args.out}/gifs")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(records, indent=1) + "\n")
-        print(f"# wrote {len(records)} records to {args.json}")
+        write_json(args.json, records)
     return 0
 
 

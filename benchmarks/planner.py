@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
-import json
 import os
 import platform
 import statistics
@@ -35,6 +34,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from benchmarks.records import write_json  # noqa: E402
 from planner.decoding import DecodeConfig  # noqa: E402
 from planner.paper import paper_scenes  # noqa: E402
 from planner.symbolic import SymbolicPlanner, shortest_plan  # noqa: E402
@@ -340,8 +340,7 @@ def main(argv=None) -> int:
     if args.json:
         records = [dict(source="paper", backend="ollama", model=m, scene_set="paper", exact_of_14_scored=s)
                    for m, s in PAPER_TABLE_6] + [dict(source="ours", **row) for row in rows]
-        Path(args.json).write_text(json.dumps(records, indent=1) + "\n")
-        print(f"# wrote {len(records)} records to {args.json}")
+        write_json(args.json, records)
     return 0
 
 

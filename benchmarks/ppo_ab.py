@@ -20,7 +20,6 @@ XLA_FLAGS set, as throughput.py's PPO rows do).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import subprocess
@@ -32,6 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if __package__ in (None, ""):  # `python benchmarks/ppo_ab.py`: make the repository root importable
     sys.path.insert(0, str(ROOT))
 
+from benchmarks.records import write_json  # noqa: E402
 from train.ppo_timing import compile_phases, median_phases, timed_update  # noqa: E402
 
 CHILD_ENV = "JAXGRID_PPO_AB_CHILD"
@@ -157,8 +157,7 @@ def main(argv=None) -> int:
         return 2
     print_table(records)
     if args.json:
-        Path(args.json).write_text(json.dumps(records, indent=2))
-        print(f"wrote {len(records)} records to {args.json}")
+        write_json(args.json, records)
     return 0
 
 

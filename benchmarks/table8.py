@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # `python benchmarks/table8.py`
     sys.path.insert(0, str(ROOT))
 
+from benchmarks.records import write_json  # noqa: E402
 from train import checkpoint as ckpt  # noqa: E402
 from train.evaluate import EVAL_SEED, evaluate  # noqa: E402
 
@@ -207,8 +208,7 @@ def main(argv=None) -> int:
     if skipped:
         print(f"\nnot committed (skipped): {', '.join(skipped)}")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(records, indent=1))
+        write_json(args.json, records)
     if args.write_docs:
         replace_between(RESULTS, RESULTS_MARKERS, table)
         replace_between(CHECKPOINTS / "README.md", CKPT_MARKERS, checkpoints_markdown(records, args.episodes))

@@ -15,7 +15,6 @@ compiles at 0). Both sides must compute the same thing: the largest difference b
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -27,6 +26,7 @@ if __package__ in (None, ""):  # `python benchmarks/xla_options_ab.py`: make the
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from benchmarks.records import write_json  # noqa: E402
 from jaxgrid import generator  # noqa: E402
 from jaxgrid.params import params_for_task  # noqa: E402
 
@@ -174,8 +174,7 @@ def main(argv=None) -> int:
         return 2
     print_table(records)
     if args.json:
-        Path(args.json).write_text(json.dumps(records, indent=2))
-        print(f"wrote {len(records)} records to {args.json}")
+        write_json(args.json, records)
     return 0
 
 
