@@ -20,15 +20,18 @@ import jax  # noqa: E402
 # Tests import their helpers (e.g. minigrid_mirror) as top-level modules.
 sys.path.insert(0, os.path.dirname(__file__))
 
-# Compiled programs are kept on disk (keyed by program, jax version and flags, so never stale): a CLI test's
-# subprocesses (a run, then its resume) reuse each other's compiles, and a second run of the suite skips most.
-# The pytest processes only read it: a crash there costs every test after it, where a crash in a subprocess
-# fails one test, and a process that had compiled hundreds of programs did crash once in XLA's compile (CI
-# 2026-12-17; first blamed on the cache write, it is the mapping limit below). Set JAX_COMPILATION_CACHE_DIR to
-# move it; .cache/ is git-ignored.
+# Compiled programs are kept on disk (keyed by program, jax version and flags, so never stale) and shared by every
+# process of the run: the two pytest workers and the subprocesses the tests start (a CLI run, then its resume, compile
+# the same programs; so do the workers' many single-op programs). Every program is written, however fast it compiled
+# (minimum compile time 0: most are eager single ops, ~10-20 ms each, and every process compiles the same ones;
+# docs/PERFORMANCE.md, "The tests without XLA's fusion emitters"). The pytest processes once only read it, after a
+# crash in XLA's compile (CI 2026-12-17) first blamed on the cache write; it was the mapping limit below. Set
+# JAX_COMPILATION_CACHE_DIR to move it; .cache/ is git-ignored.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parent.parent / ".cache" / "jax-tests"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")  # for the subprocesses
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))  # read, never write (see above)
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 # Every XLA:CPU executable a process keeps holds memory mappings of its own (about 5,000 for test_ppo_train.py's
