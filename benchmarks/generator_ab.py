@@ -26,7 +26,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.ppo_ab import load_at  # noqa: E402
-from benchmarks.records import write_json  # noqa: E402
+from benchmarks.records import report  # noqa: E402
 from jaxgrid import generator as current  # noqa: E402
 from jaxgrid.params import params_for_task  # noqa: E402
 
@@ -106,10 +106,7 @@ def main(argv=None) -> int:
     except ValueError as e:  # an unknown task or git ref
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print_table(records)
-    if args.json:
-        write_json(args.json, records)
-    return 0
+    return report(records, print_table, args.json)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if __package__ in (None, ""):  # `python benchmarks/ppo_ab.py`: make the repository root importable
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.records import write_json  # noqa: E402
+from benchmarks.records import report  # noqa: E402
 from train.ppo_timing import compile_phases, median_phases, timed_update  # noqa: E402
 
 CHILD_ENV = "JAXGRID_PPO_AB_CHILD"
@@ -155,10 +155,7 @@ def main(argv=None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print_table(records)
-    if args.json:
-        write_json(args.json, records)
-    return 0
+    return report(records, print_table, args.json)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ if __package__ in (None, ""):  # `python benchmarks/xla_options_ab.py`: make the
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.records import write_json  # noqa: E402
+from benchmarks.records import report  # noqa: E402
 from jaxgrid import generator  # noqa: E402
 from jaxgrid.params import params_for_task  # noqa: E402
 
@@ -172,10 +172,7 @@ def main(argv=None) -> int:
     except (ValueError, jax.errors.JaxRuntimeError) as err:
         print(f"error: {str(err).splitlines()[0]}", file=sys.stderr)
         return 2
-    print_table(records)
-    if args.json:
-        write_json(args.json, records)
-    return 0
+    return report(records, print_table, args.json)
 
 
 if __name__ == "__main__":

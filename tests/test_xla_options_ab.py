@@ -4,6 +4,8 @@ script; the programs here are stand-ins that compile in a moment)."""
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import pytest
@@ -66,3 +68,15 @@ def test_an_unknown_option_is_a_one_line_usage_error(capsys):
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "xla_cpu_no_such_option" in err and "\n" not in err
     assert ab.main(["--options", "a=1", "--programs", "nothing"]) == 2
+
+
+def test_the_cli_prints_its_table_and_writes_one_record_per_row(tmp_path, capsys):
+    out = tmp_path / "ab.json"
+    assert ab.main(["--options", "xla_cpu_use_fusion_emitters=false", "--programs", "generator", "--task", "goto_goal",
+                    "--layouts", "2", "--rounds", "1", "--calls", "1", "--level", "0", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    records = json.loads(out.read_text())
+    assert [r["side"] for r in records] == ["defaults", "options"] and records[0]["program"] == "generator x2"
+    assert records[1]["options"] == {"xla_backend_optimization_level": 0, "xla_cpu_use_fusion_emitters": False}
+    assert records[0]["max_abs_difference"] == 0.0  # the generator draws integers: the same layouts either way
+    assert "generator x2" in printed and f"# wrote 2 records to {out}" in printed
