@@ -1,6 +1,7 @@
 """Shared test setup: helper modules importable by name, and one persistent XLA compilation cache for the
 subprocesses the tests start. (Layouts several files share come from jaxgrid_layouts.py.)"""
 
+import importlib.metadata
 import os
 import sys
 from pathlib import Path
@@ -10,7 +11,10 @@ from pathlib import Path
 # programs then run slower (docs/PERFORMANCE.md, "Test-suite time" and "The tests without XLA's fusion emitters").
 # Set here, before JAX makes its CPU client, for the session and the subprocesses that inherit the environment; a
 # setting already in XLA_FLAGS is kept.
-FAST_COMPILE_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
+FAST_COMPILE_FLAGS = {"xla_backend_optimization_level": "0"}
+# An XLA flag a jaxlib does not know aborts the process, so the emitters' flag only where it was checked (0.10).
+if tuple(int(p) for p in importlib.metadata.version("jaxlib").split(".")[:2]) >= (0, 10):
+    FAST_COMPILE_FLAGS["xla_cpu_use_fusion_emitters"] = "false"
 for _flag, _value in FAST_COMPILE_FLAGS.items():
     if _flag not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_flag}={_value}".strip()

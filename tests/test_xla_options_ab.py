@@ -12,6 +12,19 @@ import pytest
 
 from benchmarks import xla_options_ab as ab
 
+OPTION = "xla_cpu_use_fusion_emitters"
+
+
+def _known(option: str) -> bool:
+    try:
+        jax.jit(lambda x: x + 1).lower(1.0).compile(compiler_options={option: False})
+        return True
+    except jax.errors.JaxRuntimeError:
+        return False
+
+
+needs_option = pytest.mark.skipif(not _known(OPTION), reason=f"this jaxlib has no {OPTION} (checked on 0.10)")
+
 
 def test_options_parse_to_the_types_xla_takes():
     parsed = ab.parse_options(["a=false", "b=TRUE", "c=3", "d=0.5", "e=fast"])
@@ -32,6 +45,7 @@ def _toy_factory():
     return ab._fresh(lambda m: jnp.tanh(m @ m.T).sum(0), jnp.linspace(0.0, 1.0, 64).reshape(8, 8))
 
 
+@needs_option
 def test_each_side_is_compiled_with_its_own_options_and_the_records_pair_up():
     seen = []
 
@@ -70,6 +84,7 @@ def test_an_unknown_option_is_a_one_line_usage_error(capsys):
     assert ab.main(["--options", "a=1", "--programs", "nothing"]) == 2
 
 
+@needs_option
 def test_the_cli_prints_its_table_and_writes_one_record_per_row(tmp_path, capsys):
     out = tmp_path / "ab.json"
     assert ab.main(["--options", "xla_cpu_use_fusion_emitters=false", "--programs", "generator", "--task", "goto_goal",
