@@ -15,7 +15,8 @@ p=0.5, keys boxed with p=0.5) with the symbolic planner's plan on the true scene
 Per row: exact match (paper), valid, valid and shortest, invalid with reason counts,
 the path of every plan (LLM first try, repaired, fallback, failed), the fallback rate,
 latency median / p90 warm (system prompt already in the KV cache) and cold (not), and
-tokens generated. The plan cache is off: every plan is really decoded.
+tokens generated, and for an adapter that writes a reach line first (planner/reach.py) how many of its
+lines list exactly the rooms the robot can walk to. The plan cache is off: every plan is really decoded.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from benchmarks.records import write_json  # noqa: E402
 from planner.decoding import DecodeConfig  # noqa: E402
 from planner.paper import paper_scenes  # noqa: E402
+from planner.reach import reachable_rooms, read_reach  # noqa: E402
 from planner.symbolic import SymbolicPlanner, shortest_plan  # noqa: E402
 from planner.verify import verify  # noqa: E402
 
@@ -106,8 +108,13 @@ def run_row(planner, cases: list[Case], label: dict, cold_cases: int = 0) -> dic
     n_valid = n_shortest = n_exact = n_exact14 = n_first_valid = n_first_shortest = 0
     multi = multi_shortest = 0
     by_length = collections.defaultdict(collections.Counter)  # reference plan length -> counts
+    reach_lines = reach_right = 0  # answers of an adapter that writes a reach line first (planner/reach.py)
     for case in cases:
         result = planner.plan(case.text)
+        listed = read_reach(result.raw_text or "")
+        if listed is not None:
+            reach_lines += 1
+            reach_right += listed == reachable_rooms(case.truth)
         paths[result.path] += 1
         latencies.append(result.latency_s)
         tokens.append(result.tokens_generated)
@@ -171,6 +178,8 @@ def run_row(planner, cases: list[Case], label: dict, cold_cases: int = 0) -> dic
         cold_samples=len(cold),
         plans_with_llm_decisions=n_decided if decisions_known else None,
         latency_median_warm_when_llm_decided_s=statistics.median(decided_latencies) if decided_latencies else None,
+        reach_lines=reach_lines,
+        reach_lines_right=reach_right,
         tokens_generated_mean=statistics.mean(tokens) if tokens else None,
         tokens_generated_total=sum(tokens),
     )
@@ -265,7 +274,8 @@ def print_row(row: dict) -> None:
         flush=True,
     )
     if row["scene_set"] != "paper":
-        print(f"#   {row['scene_set']}: first try shortest {row['first_try_valid_and_shortest']}/{n}; by plan length (first try / all "
+        reach = f"; reach line right {row['reach_lines_right']}/{row['reach_lines']}" if row.get("reach_lines") else ""
+        print(f"#   {row['scene_set']}: first try shortest {row['first_try_valid_and_shortest']}/{n}{reach}; by plan length (first try / all "
               "shortest / scenes): " + ", ".join(f"{k}: {c['first_try_valid_and_shortest']}/{c['valid_and_shortest']}/{c['scenes']}"
                                                 for k, c in row["by_plan_length"].items()), flush=True)  # fmt: skip
 

@@ -298,12 +298,16 @@ def make_lora(hp: HParams, spec: LoraSpec, lora_params: dict) -> Lora:
     return Lora(params=lora_params, start=lora_start(hp, spec), scale=spec.alpha / spec.rank)
 
 
-def write_lora_adapter(path: str | Path, hp: HParams, spec: LoraSpec, lora_params: dict, dtype: str = "f16") -> Path:
+def write_lora_adapter(path: str | Path, hp: HParams, spec: LoraSpec, lora_params: dict, dtype: str = "f16",
+                       answer_format: str = "plan") -> Path:  # fmt: skip
     """Write a GGUF LoRA adapter that llama.cpp loads with `Llama(lora_path=...)`.
 
-    dtype "f16" halves the file; "f32" keeps the trained values exactly.
+    dtype "f16" halves the file; "f32" keeps the trained values exactly. `answer_format` is stored
+    under `ANSWER_FORMAT_KEY` (llama.cpp ignores keys it does not know).
     """
     import gguf
+
+    from planner.models import ANSWER_FORMAT_KEY
 
     np_dtype = {"f16": np.float16, "f32": np.float32}[dtype]
     path = Path(path)
@@ -313,6 +317,7 @@ def write_lora_adapter(path: str | Path, hp: HParams, spec: LoraSpec, lora_param
     writer.add_type(gguf.GGUFType.ADAPTER)
     writer.add_string(gguf.Keys.Adapter.TYPE, "lora")
     writer.add_float32(gguf.Keys.Adapter.LORA_ALPHA, float(spec.alpha))
+    writer.add_string(ANSWER_FORMAT_KEY, answer_format)
     start = lora_start(hp, spec)
     for target in spec.targets:
         a_all, b_all = np.asarray(lora_params[target]["a"]), np.asarray(lora_params[target]["b"])

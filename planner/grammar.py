@@ -13,9 +13,11 @@ handed to llama.cpp.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from dataclasses import dataclass
 
+from jaxgrid.constants import ROOM_NAMES
 from jaxgrid.missions import MISSION_TO_ID
 from jaxgrid.scene import Scene
 
@@ -23,7 +25,8 @@ from planner.abstract import Reason, apply, initial_state, world_of
 from planner.symbolic import candidate_steps
 
 STEP_SETS = ("present", "useful", "valid")
-_LITERAL = re.compile(r'"(?:[a-z ]+|\\n|\d+\. )"')
+_LITERAL = re.compile(r'"(?:[a-z ]+|\\n|\d+\. |reach: |, )"')
+_ROOMS = frozenset(name for names in ROOM_NAMES.values() for name in names)
 _RULE = re.compile(r"^([a-z][a-z0-9-]*) ::= (.+)$")
 
 
@@ -68,10 +71,12 @@ class Node:
 
 @dataclass(frozen=True)
 class PlanLanguage:
-    """The set of plans a constrained decoder may write; `nodes[0]` is the first line."""
+    """The set of plans a constrained decoder may write; `nodes[0]` is the first line. `rooms`: the scene's
+    rooms, which a reach line (planner/reach.py) may list before the plan."""
 
     mission: str
     nodes: tuple[Node, ...]
+    rooms: tuple[str, ...] = ()
 
     def plans(self, limit: int = 100_000):
         """Every plan of the language (for tests and small languages), depth first."""
@@ -101,12 +106,12 @@ def plan_language(scene: Scene, max_steps: int = 10, steps: str = "useful") -> P
     if scene.mission not in MISSION_TO_ID:
         raise ValueError(f"unknown mission {scene.mission!r}")
     if steps == "valid":
-        return _world_language(scene, max_steps)
+        return dataclasses.replace(_world_language(scene, max_steps), rooms=scene.rooms)
     options = allowed_steps(scene, steps)
     nodes = tuple(
         Node(n, True, tuple((step, n) for step in options) if n < max_steps else ()) for n in range(1, max_steps + 1)
     )
-    return PlanLanguage(scene.mission, _trim(nodes))
+    return PlanLanguage(scene.mission, _trim(nodes), scene.rooms)
 
 
 def _trim(nodes: tuple[Node, ...]) -> tuple[Node, ...]:
@@ -169,10 +174,27 @@ def _alternatives(strings) -> str:
     return " | ".join(f'"{s}"' for s in strings)
 
 
-def to_gbnf(language: PlanLanguage) -> str:
-    """The language as GBNF text, checked against the template (raises GrammarError otherwise)."""
-    names = ["root"] + [f"n{i}" for i in range(1, len(language.nodes))]
-    lines = []
+def _reach_rules(rooms: tuple[str, ...], then: str) -> list[str]:
+    """GBNF rules of a reach line: "reach: " and then distinct rooms joined by ", ", ended by a newline and
+    the rule `then`. One rule per set of rooms listed so far, defined before any larger set's, so no rule refers back."""
+    sets = sorted(range(1, 1 << len(rooms)), key=lambda mask: (bin(mask).count("1"), mask))
+    name = {mask: f"r{mask}" for mask in sets}
+    lines = ["root ::= \"reach: \" (" + " | ".join(f'"{room}" {name[1 << i]}' for i, room in enumerate(rooms)) + ")"]
+    for mask in sets:
+        more = [f'"{room}" {name[mask | 1 << i]}' for i, room in enumerate(rooms) if not mask & 1 << i]
+        body = f'"\\n" {then}' + (f' | ", " ({" | ".join(more)})' if more else "")
+        lines.append(f"{name[mask]} ::= {body}")
+    return lines
+
+
+def to_gbnf(language: PlanLanguage, reach: bool = False) -> str:
+    """The language as GBNF text, checked against the template (raises GrammarError otherwise); with `reach`,
+    a reach line over `language.rooms` comes first."""
+    if reach and not language.rooms:
+        raise GrammarError("a reach line needs the language's rooms")
+    first = "n0" if reach else "root"
+    names = [first] + [f"n{i}" for i in range(1, len(language.nodes))]
+    lines = _reach_rules(language.rooms, first) if reach else []
     for i, node in enumerate(language.nodes):
         groups: dict[int, list[str]] = {}
         for step, nxt in node.steps:
@@ -229,8 +251,8 @@ def _check_sequence(name: str, tokens: list[str], pos: int, rules: dict[str, str
             if not _LITERAL.fullmatch(token):
                 raise GrammarError(f"rule {name!r}: literal {token} outside the template")
             inner = token[1:-1]
-            if re.fullmatch(r"[a-z ]+", inner) and inner not in MISSION_TO_ID:
-                raise GrammarError(f"rule {name!r}: {inner!r} is not a vocabulary subtask")
+            if re.fullmatch(r"[a-z ]+", inner) and inner not in MISSION_TO_ID and inner not in _ROOMS:
+                raise GrammarError(f"rule {name!r}: {inner!r} is not a vocabulary subtask or a room name")
         else:
             if token not in rules:
                 raise GrammarError(f"rule {name!r} refers to undefined rule {token!r}")
@@ -247,7 +269,8 @@ def check_grammar(text: str) -> None:
     """Raise GrammarError unless `text` is a grammar of `plan_grammar`'s template.
 
     Checks: one rule per line; rule names defined once and every referenced name
-    defined; "root" present; literals only vocabulary subtasks, numbers "N. " or "\\n";
+    defined; "root" present; literals only vocabulary subtasks, room names, numbers "N. ", "\\n", or a reach
+    line's "reach: " and ", ";
     parentheses balanced; no empty alternative or rule; no quantifiers; no recursion
     (rules may refer only to rules defined after them, so none can reach itself).
     """

@@ -39,8 +39,9 @@ from planner.base import BackendError, PlanResult
 from planner.cache import PlanCache, plan_key
 from planner.decoding import DecodeConfig, Generation, decode, grammar_for
 from planner.grammar import GrammarError, PlanLanguage, to_gbnf
-from planner.models import ModelError, file_sha256, resolve_adapter, resolve_model
+from planner.models import ModelError, adapter_answer_format, file_sha256, resolve_adapter, resolve_model
 from planner.prompt import COMPACT_PROMPT_VERSION, PROMPT_VERSION, EXAMPLE_SCENES, compact_messages, plan_messages
+from planner.reach import REACH_PREFIX, format_reach
 from planner.scene_io import canonical_text, parse_scene
 
 CHATML = (
@@ -145,6 +146,8 @@ class LlamaCppPlanner:
         self.cache = cache
         self.model_path = resolve_model(config.model)
         self.adapter_path = resolve_adapter(config.adapter, self.model_path)
+        # what the adapter's model writes before its plan (planner/reach.py); the base model writes the plan alone
+        self.answer_format = adapter_answer_format(self.adapter_path) if self.adapter_path is not None else "plan"
         self.name = f"llama.cpp:{self.model_label}:{config.decode.mode}"
         if not llama_available():
             raise ModelError("llama-cpp-python is not installed: pip install 'jaxgrid-planner[planner]'")
@@ -255,7 +258,7 @@ class LlamaCppPlanner:
             return self._generate_choices(tokens, language)
         llama_grammar = None
         if language is not None:
-            grammar = to_gbnf(language)
+            grammar = to_gbnf(language, reach=self.answer_format == "reach")
             self.check_grammar(grammar)
             llama_grammar = self._llama_cpp.LlamaGrammar.from_string(grammar, verbose=False)
         self._rewind()
@@ -281,21 +284,19 @@ class LlamaCppPlanner:
         Pending tokens are evaluated in one batch just before the next choice, and never
         if no choice follows, so a plan the language forces costs no model time. This is
         greedy constrained decoding restricted to each string's own tokenization (a GBNF
-        sampler may also take other spellings of the same text).
+        sampler may also take other spellings of the same text). An adapter that writes a
+        reach line (planner/reach.py) chooses it the same way first, one room at a time.
         """
         if self.config.temperature != 0:
             raise ValueError("the choices decoder is greedy: use temperature 0 or decoder='gbnf'")
         self._rewind()
         eos = self.llm.token_eos()
         pending = list(tokens[len(self._prefix) :])
-        answer, lines, decisions, index = [], [], 0, 0
-        while True:
-            node = language.nodes[index]
-            options = {}
-            if node.ends:
-                options[tuple(self._encode(f"{node.number}. {language.mission}")) + (eos,)] = (language.mission, None)
-            for step, nxt in node.steps:
-                options.setdefault(tuple(self._encode(f"{node.number}. {step}\n")), (step, nxt))
+        answer, lines, decisions = [], [], 0
+
+        def choose(options: dict):
+            """The value of the option (token tuple -> value) the model's logits pick, its tokens appended."""
+            nonlocal pending, decisions
             alive, pos = list(options), 0
             while len(alive) > 1:
                 heads = {option[pos] for option in alive if pos < len(option)}
@@ -312,8 +313,24 @@ class LlamaCppPlanner:
                 pos += 1
             chosen = alive[0]
             pending.extend(chosen[pos:])
-            step, nxt = options[chosen]
             answer.extend(token for token in chosen if token != eos)
+            return options[chosen]
+
+        if self.answer_format == "reach":
+            listed = [choose({tuple(self._encode(f"{REACH_PREFIX}{room}")): room for room in language.rooms})]
+            while (room := choose({tuple(self._encode(f", {room}")): room for room in language.rooms if room not in listed}
+                                  | {tuple(self._encode("\n")): None})) is not None:  # fmt: skip
+                listed.append(room)
+            lines.append(format_reach(listed))
+        index = 0
+        while True:
+            node = language.nodes[index]
+            options = {}
+            if node.ends:
+                options[tuple(self._encode(f"{node.number}. {language.mission}")) + (eos,)] = (language.mission, None)
+            for step, nxt in node.steps:
+                options.setdefault(tuple(self._encode(f"{node.number}. {step}\n")), (step, nxt))
+            step, nxt = choose(options)
             lines.append(f"{node.number}. {step}")
             if nxt is None:
                 return Generation(text="\n".join(lines), tokens=len(answer), decisions=decisions)

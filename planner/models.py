@@ -106,6 +106,18 @@ def resolve_adapter(adapter: str | Path | None, model_path: Path) -> Path | None
     return _check_gguf(Path(adapter).expanduser(), "adapter")
 
 
+ANSWER_FORMAT_KEY = "jaxgrid.answer_format"  # adapter metadata: what the model was trained to write (planner/reach.py)
+
+
+def adapter_answer_format(path: Path) -> str:
+    """What an adapter's model writes (planner/reach.py's formats): its `ANSWER_FORMAT_KEY`, or "plan" for adapters
+    written before the key existed."""
+    import gguf
+
+    field = gguf.GGUFReader(str(path)).fields.get(ANSWER_FORMAT_KEY)
+    return "plan" if field is None else str(field.contents())
+
+
 def file_sha256(path: Path) -> str:
     """sha256 of a model file (part of the plan-cache key), memoised per size and mtime."""
     stat = Path(path).stat()

@@ -45,6 +45,8 @@ def test_config_refuses_bad_values():
         ft.FinetuneConfig(seed=0)
     with pytest.raises(ValueError, match="one_step_share"):
         ft.FinetuneConfig(one_step_share=1.5)
+    with pytest.raises(ValueError, match="answer_format"):
+        ft.FinetuneConfig(answer_format="essay")
     assert ft.FinetuneConfig(examples=20, batch_size=8, epochs=2).steps == 6
 
 
@@ -53,6 +55,7 @@ def test_config_refuses_bad_values():
     [
         (["--lora-targets", "q,nope"], "targets"),
         (["--seed", "0"], "benchmark"),
+        (["--answer-format", "essay"], "answer_format"),
         (["--steps", "0"], "--steps"),
         (["--base", "/nonexistent.gguf"], "does not exist"),
     ],
@@ -74,6 +77,8 @@ def test_training_prompt_is_the_backends_compact_prompt():
     from planner.llama import chat_tokens
     from planner.paper import paper_scenes
     from planner.prompt import COMPACT_SYSTEM, compact_messages
+    from planner.reach import format_answer
+    from planner.scene_io import parse_scene
 
     tok = gm.tokenizer(path)
     scene = paper_scenes()[12]
@@ -84,6 +89,9 @@ def test_training_prompt_is_the_backends_compact_prompt():
     assert "mission: go to goal" in text  # the scene as the model sees it: lower-cased
     assert e.answer[-1] == tok.token_eos() and e.steps == len(scene.expected)
     assert tok.detokenize(list(e.answer[:-1])).decode() == "\n".join(f"{i}. {s}" for i, s in enumerate(scene.expected, 1))
+    reach = planner_data.encode(tok, scene.text, scene.expected, answer_format="reach")
+    assert reach.prompt == e.prompt and reach.answer[-1] == tok.token_eos()
+    assert tok.detokenize(list(reach.answer[:-1])).decode() == format_answer(parse_scene(scene.text), scene.expected, "reach")
 
 
 @pytest.mark.slow  # compiles the generator for two worlds (~45 s on 2 busy cores)

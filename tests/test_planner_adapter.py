@@ -89,6 +89,38 @@ def test_a_written_adapter_loads_switches_to_the_compact_prompt_and_changes_the_
     assert result.ok and result.steps[-1] == "go to goal"
 
 
+@pytest.mark.slow  # loads the embedded model once and writes an adapter (~10 s)
+@pytest.mark.parametrize("decoder", ["choices", "gbnf"])
+def test_an_adapter_that_writes_a_reach_line_is_decoded_with_one(tmp_path, decoder):
+    """The adapter's metadata says it writes a reach line (planner/reach.py): both decoders let it write one,
+    spelled from the scene's rooms, before a plan of the language; the base model's answers have none."""
+    path = embedded_model_or_skip()
+    pytest.importorskip("gguf")
+    import jax
+
+    from planner import gguf_model as gm
+    from planner.decoding import DecodeConfig
+    from planner.llama import LlamaConfig, LlamaCppPlanner
+    from planner.models import PACKAGED_ADAPTER, adapter_answer_format
+    from planner.paper import paper_scenes
+    from planner.reach import format_reach, read_reach
+    from planner.scene_io import parse_scene
+
+    hp, params = gm.load_gguf(path)
+    spec = gm.LoraSpec(rank=2, alpha=2.0, n_layers=1, targets=("q", "v"))
+    lora = gm.init_lora(jax.random.key(0), hp, params, spec)
+    adapter = gm.write_lora_adapter(tmp_path / "reach.gguf", hp, spec, lora, answer_format="reach")
+    assert adapter_answer_format(adapter) == "reach" and adapter_answer_format(PACKAGED_ADAPTER) in ("plan", "reach")
+    planner = LlamaCppPlanner(LlamaConfig(adapter=str(adapter), decoder=decoder,
+                                          decode=DecodeConfig(mode="grammar", grammar_steps="valid")))  # fmt: skip
+    assert planner.answer_format == "reach"
+    for scene in paper_scenes()[8:15:3]:
+        result = planner.plan(scene.text)
+        rooms = read_reach(result.raw_text)
+        assert rooms and len(set(rooms)) == len(rooms) and set(rooms) <= set(parse_scene(scene.text).rooms)
+        assert result.raw_text.startswith(format_reach(rooms) + "\n1. ") and result.ok
+
+
 def test_a_gguf_reader_is_shared_until_its_file_changes(tmp_path):
     gguf = pytest.importorskip("gguf")
     import os

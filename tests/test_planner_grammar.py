@@ -23,7 +23,10 @@ SCENES = [parse_scene(p.text) for p in paper_scenes()] + random_scenes(150, seed
 
 
 def all_grammars():
-    return [plan_grammar(s, max_steps=m, steps=k) for s in SCENES for k in STEP_SETS for m in (1, 3, 10)]
+    from planner.grammar import plan_language, to_gbnf
+
+    plain = [plan_grammar(s, max_steps=m, steps=k) for s in SCENES for k in STEP_SETS for m in (1, 3, 10)]
+    return plain + [to_gbnf(plan_language(s, max_steps=3, steps=k), reach=True) for s in SCENES[:40] for k in STEP_SETS]
 
 
 def test_grammars_follow_the_template():
@@ -43,6 +46,8 @@ def test_grammars_follow_the_template():
         ('root ::= \n', "not 'name ::= body'"),
         ('root ::= "rm -rf"\n', "outside the template"),
         ('root ::= "fly to the moon"\n', "not a vocabulary subtask"),
+        ('root ::= "reach: " "the kitchen"\n', "not a vocabulary subtask or a room name"),
+        ('root ::= "reach, "\n', "outside the template"),
         ('root ::= "1. " mission*\nmission ::= "go to goal"\n', "characters outside"),
         ('root ::= "1. " step\nstep ::= "go to goal" step\n', "refers back"),
         ('root ::= "1. " step\nstep ::= root\n', "refers back"),
@@ -164,3 +169,27 @@ def test_gbnf_text_and_language_hold_the_same_plans(steps):
     for scene in SCENES[:30]:
         language = plan_language(scene, max_steps=3, steps=steps)
         assert sorted(parse_plan(s) for s in _sentences(to_gbnf(language))) == sorted(language.plans())
+
+
+@pytest.mark.parametrize("steps", STEP_SETS)
+def test_a_reach_grammar_spells_any_distinct_rooms_then_the_plan_language(steps):
+    """With `reach`, a sentence is "reach: " + distinct scene rooms joined by ", " (any order, at least one) +
+    a newline + a plan of the same language: the grammar spells the line, the model decides it."""
+    import itertools
+
+    from planner.base import parse_plan
+    from planner.grammar import plan_language, to_gbnf
+    from planner.reach import format_reach, read_reach
+
+    for scene in [s for s in SCENES if len(s.rooms) in (1, 3, 4)][:12]:
+        language = plan_language(scene, max_steps=2, steps=steps)
+        heads, plans = set(), set()
+        for sentence in _sentences(to_gbnf(language, reach=True)):
+            head, rest = sentence.split("\n", 1)
+            rooms = read_reach(sentence)
+            assert head == format_reach(rooms)
+            heads.add(rooms)
+            plans.add(parse_plan(rest))
+        orders = {p for k in range(1, len(scene.rooms) + 1) for p in itertools.permutations(scene.rooms, k)}
+        assert heads == orders
+        assert plans == set(language.plans())

@@ -75,6 +75,8 @@ class FinetuneConfig:
                                          "instead of B = 0; its rank, alpha and targets must be this run's, its "
                                          "blocks the upper ones of --lora-layers (added blocks start at B = 0)")
     seed: int = cli.config_field(1, "scene and initialisation seed (the held-out scenes use seed + 1000)")
+    answer_format: str = cli.config_field("plan", "what the model learns to write: 'plan', or 'reach' (the rooms the "
+                                          "robot can walk to, then the plan; planner/reach.py); stored in the adapter")
 
     def __post_init__(self):
         for name in ("examples", "epochs", "heldout", "batch_size", "lora_rank", "lora_layers", "eval_every"):
@@ -88,6 +90,10 @@ class FinetuneConfig:
         if self.seed == BENCHMARK_SEED or self.seed + 1000 == BENCHMARK_SEED:
             raise ValueError(f"seed {BENCHMARK_SEED} is benchmarks/planner.py's held-out set; choose another")
         self.lora_spec()  # validates the targets
+        from planner.reach import ANSWER_FORMATS
+
+        if self.answer_format not in ANSWER_FORMATS:
+            raise ValueError(f"answer_format must be one of {ANSWER_FORMATS}, got {self.answer_format!r}")
 
     @property
     def steps(self) -> int:
@@ -212,8 +218,9 @@ def prepare(cfg: FinetuneConfig, log=print, resume: bool = False) -> Prepared:
     shares = dict(one_step_share=cfg.one_step_share, all_kinds_share=cfg.all_kinds_share, main_share=cfg.main_share)
     heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, exclude=exclude, **shares)
     train_pairs = labelled_scenes(cfg.examples, cfg.seed, exclude=exclude, **shares)
-    out = Prepared(base, hp, params, [encode(tok, t, p) for t, p in train_pairs], [encode(tok, t, p) for t, p in heldout_pairs],
-                   init_lora)
+    fmt = cfg.answer_format
+    out = Prepared(base, hp, params, [encode(tok, t, p, fmt) for t, p in train_pairs],
+                   [encode(tok, t, p, fmt) for t, p in heldout_pairs], init_lora)
     lengths = np.array([len(e.prompt) + len(e.answer) for e in out.data])
     plan_lengths = np.bincount([e.steps for e in out.data])
     log(f"{TAG} {base.name}: {hp.n_layer} blocks, LoRA rank {spec.rank} on {','.join(spec.targets)} of the upper "
@@ -301,7 +308,8 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
     def save(step: int, wall: float):
         ckpt.save(Path(out) / ckpt.CKPT_DIR, step, lora, config, dict(step=step, wall_s=wall, command=command,
                   eval=last_eval), opt_state=opt_state, max_to_keep=2)  # fmt: skip
-        gm.write_lora_adapter(Path(out) / ADAPTER_FILE, hp, spec, jax.tree.map(np.asarray, lora))
+        gm.write_lora_adapter(Path(out) / ADAPTER_FILE, hp, spec, jax.tree.map(np.asarray, lora),
+                              answer_format=cfg.answer_format)
 
     def run_eval(step: int, wall: float):
         nonlocal last_eval

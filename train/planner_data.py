@@ -104,13 +104,16 @@ class Encoded:
     steps: int
 
 
-def encode(tok, text: str, plan: tuple) -> Encoded:
-    from planner.base import format_plan
+def encode(tok, text: str, plan: tuple, answer_format: str = "plan") -> Encoded:
+    """The example of (scene text, plan); `answer_format` "reach" puts the reach line (planner/reach.py) before the plan."""
     from planner.llama import chat_tokens
     from planner.prompt import compact_messages
+    from planner.reach import format_answer
+    from planner.scene_io import parse_scene
 
     prompt = chat_tokens(tok, compact_messages(text))
-    answer = tok.tokenize(format_plan(plan).encode("utf-8"), add_bos=False, special=False) + [tok.token_eos()]
+    answer_text = format_answer(parse_scene(text), plan, answer_format)
+    answer = tok.tokenize(answer_text.encode("utf-8"), add_bos=False, special=False) + [tok.token_eos()]
     return Encoded(tuple(prompt), tuple(answer), len(plan))
 
 
