@@ -24,12 +24,10 @@ ANSWER_FORMATS = ("plan", "reach")  # what a fine-tuned adapter writes: the plan
 def reachable_rooms(scene: Scene) -> tuple[str, ...]:
     """The rooms the robot can walk to before any step, in the reach line's order."""
     rooms = [scene.agent_room]
-    while True:
-        joined = [room for room in scene.rooms if room not in rooms and any(
-            not door.locked and room in door.rooms and (set(door.rooms) - {room}) <= set(rooms) for door in scene.doors)]
-        if not joined:
-            return tuple(rooms)
-        rooms.append(joined[0])
+    while (room := next((r for r in scene.rooms if r not in rooms and any(
+            not d.locked and r in d.rooms and set(d.rooms) - {r} <= set(rooms) for d in scene.doors)), None)) is not None:
+        rooms.append(room)
+    return tuple(rooms)
 
 
 def format_reach(rooms) -> str:
@@ -51,8 +49,9 @@ def read_reach(text: str) -> tuple[str, ...] | None:
     for line in text.splitlines():
         line = line.strip().lower()
         if line:
-            if not line.startswith(REACH_PREFIX.strip()):
+            head = REACH_PREFIX.strip()
+            if not line.startswith(head):
                 return None
-            rest = line[len(REACH_PREFIX.strip()) :].strip()
+            rest = line[len(head) :].strip()
             return tuple(room.strip() for room in rest.split(",") if room.strip())
     return None
