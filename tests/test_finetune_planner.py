@@ -47,6 +47,10 @@ def test_config_refuses_bad_values():
         ft.FinetuneConfig(one_step_share=1.5)
     with pytest.raises(ValueError, match="answer_format"):
         ft.FinetuneConfig(answer_format="essay")
+    for rooms in ("4,4", "1,4", "three", ""):
+        with pytest.raises(ValueError, match="main_rooms"):
+            ft.FinetuneConfig(main_rooms=rooms)
+    assert ft.FinetuneConfig(main_rooms="4,3").main_room_counts == (4, 3)
     assert ft.FinetuneConfig(examples=20, batch_size=8, epochs=2).steps == 6
 
 
@@ -56,6 +60,7 @@ def test_config_refuses_bad_values():
         (["--lora-targets", "q,nope"], "targets"),
         (["--seed", "0"], "benchmark"),
         (["--answer-format", "essay"], "answer_format"),
+        (["--main-rooms", "5"], "main_rooms"),
         (["--steps", "0"], "--steps"),
         (["--base", "/nonexistent.gguf"], "does not exist"),
     ],
@@ -107,6 +112,17 @@ def test_labelled_scenes_have_the_shares_and_skip_excluded_texts(monkeypatch):
     exclude = {canonical_text(t) for t, _ in first[:10]}
     again = planner_data.labelled_scenes(20, seed=5, one_step_share=0.25, all_kinds_share=0.5, exclude=exclude)
     assert not {canonical_text(t) for t, _ in again} & {canonical_text(t) for t, _ in first[:10]}
+
+
+@pytest.mark.slow  # compiles the generator for the main job's world (~15 s)
+def test_main_rooms_draws_the_main_worlds_scenes_from_those_room_counts(monkeypatch):
+    from planner.scene_io import parse_scene
+
+    monkeypatch.setattr(planner_data, "GENERATOR_BATCH", 128)
+    pairs = planner_data.labelled_scenes(12, seed=5, one_step_share=0.5, all_kinds_share=0.0, exclude=set(),
+                                         main_share=1.0, main_rooms=(4,))  # fmt: skip
+    assert len(pairs) == 12 and {parse_scene(t).n_rooms for t, _ in pairs} == {4}
+    assert sum(len(p) == 1 for _, p in pairs) == 6
 
 
 def _paper_pairs(n, seed, *_args, **_kw):

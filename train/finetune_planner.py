@@ -62,6 +62,8 @@ class FinetuneConfig:
     all_kinds_share: float = cli.config_field(0.35, "share of scenes whose mission is any subtask (the rest: go to goal)")
     main_share: float = cli.config_field(0.0, "share of the go-to-goal scenes drawn from the main job's world (2-4 rooms, "
                                          "no decoy doors; the rest: 1-4 rooms with decoys)")
+    main_rooms: str = cli.config_field("2,3,4", "room counts of the main job's world's scenes, comma-separated (the "
+                                       "main job draws 2-4; fewer to train on the harder layouts)")
     batch_size: int = cli.config_field(8, "examples per step")
     lr: float = cli.config_field(1e-3, "AdamW peak learning rate (linear warm-up, cosine decay to 10%)")
     warmup_steps: int = cli.config_field(20, "linear warm-up steps")
@@ -85,6 +87,7 @@ class FinetuneConfig:
         for name in ("one_step_share", "all_kinds_share", "main_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        self.main_room_counts  # validates the room counts
         if not self.lr > 0 or self.warmup_steps < 0 or self.weight_decay < 0:
             raise ValueError("lr must be positive, warmup_steps and weight_decay non-negative")
         if self.seed == BENCHMARK_SEED or self.seed + 1000 == BENCHMARK_SEED:
@@ -94,6 +97,16 @@ class FinetuneConfig:
 
         if self.answer_format not in ANSWER_FORMATS:
             raise ValueError(f"answer_format must be one of {ANSWER_FORMATS}, got {self.answer_format!r}")
+
+    @property
+    def main_room_counts(self) -> tuple[int, ...]:
+        try:
+            counts = tuple(int(n) for n in self.main_rooms.split(","))
+        except ValueError:
+            counts = ()
+        if not counts or len(set(counts)) != len(counts) or not set(counts) <= {2, 3, 4}:
+            raise ValueError(f"main_rooms must be distinct room counts of 2, 3 and 4, comma-separated; got {self.main_rooms!r}")
+        return counts
 
     @property
     def steps(self) -> int:
@@ -215,7 +228,8 @@ def prepare(cfg: FinetuneConfig, log=print, resume: bool = False) -> Prepared:
     gm.lora_start(hp, spec)  # refuse more LoRA layers than the model has, before any data work
     init_lora = start_adapter(cfg.init_adapter, hp, spec, jax.random.key(cfg.seed)) if cfg.init_adapter and not resume else None
     exclude = excluded_texts()
-    shares = dict(one_step_share=cfg.one_step_share, all_kinds_share=cfg.all_kinds_share, main_share=cfg.main_share)
+    shares = dict(one_step_share=cfg.one_step_share, all_kinds_share=cfg.all_kinds_share, main_share=cfg.main_share,
+                  main_rooms=cfg.main_room_counts)
     heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, exclude=exclude, **shares)
     train_pairs = labelled_scenes(cfg.examples, cfg.seed, exclude=exclude, **shares)
     fmt = cfg.answer_format
