@@ -324,17 +324,22 @@ class LlamaCppPlanner:
             lines.append(format_reach(listed))
         index = 0
         while True:
-            node = language.nodes[index]
-            options = {}
-            if node.ends:
-                options[tuple(self._encode(f"{node.number}. {language.mission}")) + (eos,)] = (language.mission, None)
-            for step, nxt in node.steps:
-                options.setdefault(tuple(self._encode(f"{node.number}. {step}\n")), (step, nxt))
-            step, nxt = choose(options)
-            lines.append(f"{node.number}. {step}")
+            step, nxt = choose(self.line_options(language, index))
+            lines.append(f"{language.nodes[index].number}. {step}")
             if nxt is None:
                 return Generation(text="\n".join(lines), tokens=len(answer), decisions=decisions)
             index = nxt
+
+    def line_options(self, language: PlanLanguage, index: int) -> dict:
+        """The plan lines node `index` of `language` allows, as token strings -> (step, next node or None):
+        "n. <step>\\n", or the mission's "n. <mission>" and end-of-text where the plan may end there."""
+        node, eos = language.nodes[index], self.llm.token_eos()
+        options = {}
+        if node.ends:
+            options[tuple(self._encode(f"{node.number}. {language.mission}")) + (eos,)] = (language.mission, None)
+        for step, nxt in node.steps:
+            options.setdefault(tuple(self._encode(f"{node.number}. {step}\n")), (step, nxt))
+        return options
 
     def _encode(self, text: str) -> list[int]:
         return self.llm.tokenize(text.encode("utf-8"), add_bos=False, special=False)
