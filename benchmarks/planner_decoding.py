@@ -202,11 +202,13 @@ def vote_row(planner, cases, votes: int, seed: int) -> dict:
     return row_record(f"vote {votes}", cases, oks, seconds)
 
 
-def print_table(records: list[dict]) -> None:
-    print(f"{'decoding':10} {'scenes':>6} {'shortest, first try':>20} {'multi-step':>11} {'median s':>9} {'p90 s':>6}")
-    for r in records:
-        print(f"{r['decoding']:10} {r['scenes']:6d} {r['first_try_shortest']:20d} "
-              f"{r['multi_step_shortest']:>5d}/{r['multi_step_scenes']:<5d} {r['median_s']:9.2f} {r['p90_s']:6.2f}")  # fmt: skip
+HEADER = f"{'decoding':10} {'scenes':>6} {'shortest, first try':>20} {'multi-step':>11} {'median s':>9} {'p90 s':>6}"
+
+
+def print_row(r: dict) -> None:
+    multi = f"{r['multi_step_shortest']}/{r['multi_step_scenes']}"
+    print(f"{r['decoding']:10} {r['scenes']:6d} {r['first_try_shortest']:20d} {multi:>11} {r['median_s']:9.2f} "
+          f"{r['p90_s']:6.2f}", flush=True)  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -241,11 +243,14 @@ def main(argv=None) -> int:
     print(f"# {planner.model_label}, {len(cases)} generated scenes, `present`, no repair, {args.threads} thread(s), "
           f"load average {os.getloadavg()[0]:.2f}", flush=True)  # fmt: skip
     planner.warm_up()
-    records = [dict(greedy_row(planner, cases), adapter=planner.model_label)]
-    records.append(dict(likeliest_row(planner, cases, args.max_expansions), adapter=planner.model_label))
+    rows = [lambda: greedy_row(planner, cases), lambda: likeliest_row(planner, cases, args.max_expansions)]
     if args.votes > 1:
-        records.append(dict(vote_row(planner, cases, args.votes, seed=0), adapter=planner.model_label))
-    print_table(records)
+        rows.append(lambda: vote_row(planner, cases, args.votes, seed=0))
+    print(HEADER, flush=True)
+    records = []
+    for row in rows:  # each row printed as it ends (the vote row takes `--votes` times the greedy one's time)
+        records.append(dict(row(), adapter=planner.model_label))
+        print_row(records[-1])
     if args.json:
         write_json(args.json, records)
     return 0
