@@ -1,117 +1,97 @@
-"""benchmarks/planner_decoding.py: the likeliest-answer search is exact, recolouring keeps plans, the script runs."""
+"""The decoding modes over a fake backend: paths, back-prompts with the verifier's reason, fallback, failures."""
 
-from __future__ import annotations
-
-import itertools
-import json
-import random
-
-import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from planner_llama_helpers import embedded_model_or_skip
 
-from benchmarks import planner_decoding as pd
+from planner.base import BackendError
+from planner.decoding import DecodeConfig, Generation, decode, grammar_for
+from planner.grammar import to_gbnf
 from planner.paper import paper_scenes
-from planner.scene_io import parse_scene
-from planner.symbolic import shortest_plan
-from planner.verify import verify
 
-VOCAB = 5
+PAPER = {p.id: p for p in paper_scenes()}
+TEXT = PAPER["multi_2"].text
 
 
-def _graph(tries):
-    """A choice graph of len(tries) states: state i offers tries[i]'s token strings, the last state ends the answer."""
-    def options(state):
-        nxt = state + 1 if state + 1 < len(tries) else None
-        return {option: (f"<{state}:{'.'.join(map(str, option))}>", nxt) for option in tries[state]}
+class Backend:
+    """Answers from a list, recording every (messages, grammar) it was asked with."""
 
-    return options
+    def __init__(self, *answers):
+        self.answers = list(answers)
+        self.calls = []
 
-
-def _model(seed):
-    """A fake language model: a fixed log-softmax per answer prefix, drawn from the prefix and `seed`."""
-    calls = []
-
-    def next_logprobs(tokens):
-        calls.append(tokens)
-        logits = np.random.default_rng(abs(hash((seed, tokens))) % 2**32).normal(0, 2, VOCAB)
-        return logits - np.log(np.exp(logits).sum())
-
-    return next_logprobs, calls
+    def __call__(self, messages, language):
+        self.calls.append((messages, language))
+        answer = self.answers.pop(0)
+        if isinstance(answer, Exception):
+            raise answer
+        return Generation(answer, tokens=len(answer.split()))
 
 
-def _prefix_free(strings):
-    return not any(a != b and b[: len(a)] == a for a in strings for b in strings)
+GOOD = "1. pick up yellow key\n2. toggle yellow door\n3. go to goal"
+BAD = "1. toggle yellow door\n2. go to goal"
 
 
-token_strings = st.lists(st.tuples(*[st.integers(0, VOCAB - 1)] * 3).map(lambda t: t[: 1 + t[0] % 3]), min_size=1,
-                         max_size=5, unique=True).filter(_prefix_free)  # fmt: skip
+def test_first_try():
+    backend = Backend(GOOD)
+    result = decode(backend, TEXT, DecodeConfig(mode="verified"))
+    assert result.path == "llm_first_try" and result.steps == PAPER["multi_2"].expected and result.attempts == 1
+    messages, grammar = backend.calls[0]
+    assert messages[0]["role"] == "system" and messages[-1]["content"] == TEXT.lower()
+    assert to_gbnf(grammar) == grammar_for(TEXT, DecodeConfig(mode="verified"))
 
 
-@settings(max_examples=60, deadline=None)
-@given(tries=st.lists(token_strings, min_size=1, max_size=3), seed=st.integers(0, 10**6))
-def test_the_search_finds_the_answer_with_the_highest_summed_logprob(tries, seed):
-    options = _graph(tries)
-    next_logprobs, _ = _model(seed)
-    scores = {}
-    for walk in itertools.product(*tries):  # every answer, scored token by token
-        tokens = tuple(t for option in walk for t in option)
-        text = "".join(options(i)[option][0] for i, option in enumerate(walk))
-        scores[text] = sum(next_logprobs(tokens[:i])[tokens[i]] for i in range(len(tokens)))
-    text, score, _ = pd.likeliest(0, options, next_logprobs)
-    assert score == pytest.approx(max(scores.values())) and scores[text] == pytest.approx(score)
+def test_repair_sends_the_verifier_reason_back():
+    backend = Backend(BAD, GOOD)
+    result = decode(backend, TEXT, DecodeConfig(mode="verified", repairs=2))
+    assert result.path == "repaired" and result.attempts == 2 and result.failures == ("locked_without_key",)
+    second = backend.calls[1][0]
+    assert second[-2] == {"role": "assistant", "content": BAD}
+    assert "step 1 (toggle yellow door)" in second[-1]["content"] and "key" in second[-1]["content"]
+    assert result.tokens_generated == len(BAD.split()) + len(GOOD.split())
 
 
-def test_the_search_asks_the_model_only_where_a_choice_or_a_score_needs_it():
-    options = _graph([[(1, 2, 3)], [(4,), (0, 1)]])
-    next_logprobs, calls = _model(0)
-    assert pd.likeliest(0, options, next_logprobs) is not None
-    assert calls[:3] == [(), (1,), (1, 2)]  # the forced string is scored token by token
-    assert pd.likeliest(0, options, _model(0)[0], max_expansions=2) is None  # out of calls: no answer
+def test_fallback_after_all_repairs_fail():
+    backend = Backend(BAD, "1. go to goal", "no plan here")
+    result = decode(backend, TEXT, DecodeConfig(mode="verified", repairs=2))
+    assert result.path == "fallback" and result.steps == PAPER["multi_2"].expected
+    assert result.failures == ("locked_without_key", "unreachable", "parse_error") and result.attempts == 3
 
 
-def test_options_that_are_not_prefix_free_are_refused():
-    with pytest.raises(ValueError, match="prefix-free"):
-        pd.likeliest(0, _graph([[(1,), (1, 2)]]), _model(0)[0])
+def test_failure_without_fallback():
+    result = decode(Backend(BAD), TEXT, DecodeConfig(mode="verified", repairs=0, fallback=False))
+    assert result.path == "failed" and result.steps is None and "no valid plan" in result.error
 
 
-def test_a_recoloured_scene_has_the_recoloured_shortest_plan():
-    rng = random.Random(0)
-    for paper in paper_scenes():
-        scene = parse_scene(paper.text)
-        plan = shortest_plan(scene)
-        for mapping in pd.colour_permutations(3, rng)[1:]:
-            copy = pd.recoloured(scene, mapping)
-            assert copy != scene or all(k == v for k, v in mapping.items())
-            other = shortest_plan(copy)
-            assert (plan is None) == (other is None)
-            if plan is not None:
-                mapped = tuple(pd.recolour(step, mapping) for step in plan)
-                assert verify(mapped, copy).ok and len(other) == len(plan)
-                inverse = {v: k for k, v in mapping.items()}
-                assert pd.recoloured(copy, inverse) == scene
+def test_grammar_and_free_modes_do_not_verify():
+    result = decode(Backend(BAD), TEXT, DecodeConfig(mode="grammar"))
+    assert result.path == "llm_first_try" and result.steps == ("toggle yellow door", "go to goal")
+    backend = Backend("<think>hmm</think>\n1. go to goal")
+    result = decode(backend, TEXT, DecodeConfig(mode="free"))
+    assert result.steps == ("go to goal",) and backend.calls[0][1] is None
+    unparsable = decode(Backend("I would go to the goal."), TEXT, DecodeConfig(mode="free"))
+    assert not unparsable.ok and unparsable.failures == ("parse_error",) and "no numbered steps" in unparsable.error
 
 
-def test_the_vote_takes_the_commonest_plan_and_ties_go_to_the_first():
-    a, b = ("go to goal",), ("pick up red key", "go to goal")
-    assert pd.majority([a, b, b]) == b
-    assert pd.majority([b, a, None, a, b]) == b
-    assert pd.majority([None]) is None
+def test_backend_errors_are_reported_not_raised():
+    down = BackendError("server unreachable")
+    result = decode(Backend(down), TEXT, DecodeConfig(mode="grammar"))
+    assert result.path == "failed" and result.error == "server unreachable"
+    result = decode(Backend(down), TEXT, DecodeConfig(mode="verified"))
+    assert result.path == "fallback" and result.ok and result.failures == ("backend_error",)
 
 
-@pytest.mark.slow  # the embedded model on 3 scenes, three decodings (~15 s)
-def test_the_script_prints_and_writes_its_rows(tmp_path, capsys):
-    embedded_model_or_skip()
-    out = tmp_path / "rows.json"
-    assert pd.main(["--scenes", "3", "--votes", "2", "--json", str(out)]) == 0
-    records = json.loads(out.read_text())
-    assert [r["decoding"] for r in records] == ["greedy", "likeliest", "vote 2"]
-    assert all(r["scenes"] == 3 and 0 <= r["first_try_shortest"] <= 3 for r in records)
-    assert "likeliest" in capsys.readouterr().out
+def test_a_longer_valid_plan_is_sent_back_with_a_length_bound():
+    longer = "1. toggle grey box\n2. pick up grey key\n3. toggle grey door\n4. go to goal"
+    backend = Backend(longer, GOOD)
+    result = decode(backend, TEXT, DecodeConfig(mode="verified"))
+    assert result.path == "repaired" and result.steps == PAPER["multi_2"].expected and result.failures == ("not_shortest",)
+    assert "has 4 steps; a plan with 3 steps exists" in backend.calls[1][0][-1]["content"]
+    first, second = backend.calls[0][1], backend.calls[1][1]
+    assert max(len(p) for p in first.plans()) > 3 and max(len(p) for p in second.plans()) == 3
+    lenient = decode(Backend(longer), TEXT, DecodeConfig(mode="verified", shortest=False))
+    assert lenient.path == "llm_first_try" and len(lenient.steps) == 4
 
 
-def test_bad_arguments_exit_2(capsys):
-    assert pd.main(["--scenes", "0"]) == 2
-    assert "--scenes" in capsys.readouterr().err
+@pytest.mark.parametrize("kw", [{"mode": "beam"}, {"grammar_steps": "all"}, {"repairs": -1}, {"mode": "grammar", "grammar_steps": "none"}])
+def test_bad_configs_are_rejected(kw):
+    with pytest.raises(ValueError):
+        DecodeConfig(**kw)
