@@ -19,18 +19,16 @@ BENCHMARK_SEED, BENCHMARK_SCENES = 0, 1000  # benchmarks/planner.py's generated 
 GENERATOR_BATCH = 2000  # scenes drawn per generator call while filling the shares
 
 
-MAIN_ROOMS = (2, 3, 4)  # the main job's world: its complex missions' room counts
-
-
-def world_params(main_rooms: tuple[int, ...] = MAIN_ROOMS) -> dict:
+def world_params(main_rooms: tuple[int, ...] | None = None) -> dict:
     """The worlds scenes come from: go-to-goal complex missions with decoy doors ("goal"), every subtask kind
     behind locked doors ("kinds"), and the main job's own world ("main": complex missions, no decoys), drawn
-    from `main_rooms` room counts (by default the main job's own 2-4)."""
+    from `main_rooms` room counts (None: the main job's own, 2-4)."""
     import jaxgrid
 
+    main = {} if main_rooms is None else dict(room_counts=tuple(main_rooms))
     return dict(goal=jaxgrid.params_for_task("complex", room_counts=(1, 2, 3, 4), decoy_doors=True),
                 kinds=jaxgrid.EnvParams(room_counts=(1, 2, 3, 4), all_doors_open=False, decoy_doors=True),
-                main=jaxgrid.params_for_task("complex", room_counts=tuple(main_rooms)))  # fmt: skip
+                main=jaxgrid.params_for_task("complex", **main))  # fmt: skip
 
 
 # each world's generator seeds: the first two as before "main" existed, so older runs draw the same scenes
@@ -60,9 +58,9 @@ def excluded_texts() -> set[str]:
 
 
 def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: float, exclude: set[str],
-                    main_share: float = 0.0, main_rooms: tuple[int, ...] = MAIN_ROOMS) -> list[tuple[str, tuple]]:  # fmt: skip
+                    main_share: float = 0.0, main_rooms: tuple[int, ...] | None = None) -> list[tuple[str, tuple]]:  # fmt: skip
     """`n` distinct (scene text, shortest plan) pairs, with the asked shares of one-step plans, of any-subtask
-    worlds, and of the go-to-goal scenes that come from the main job's world (with `main_rooms` rooms); texts in
+    worlds, and of the go-to-goal scenes that come from the main job's world (`main_rooms`: see world_params); texts in
     `exclude` are skipped (and every chosen text is added to it)."""
     from jaxgrid.scene import scene_text
     from planner.scene_io import canonical_text
