@@ -299,15 +299,15 @@ def make_lora(hp: HParams, spec: LoraSpec, lora_params: dict) -> Lora:
 
 
 def write_lora_adapter(path: str | Path, hp: HParams, spec: LoraSpec, lora_params: dict, dtype: str = "f16",
-                       answer_format: str = "plan") -> Path:  # fmt: skip
+                       answer_format: str = "plan", scene_format: str = "text") -> Path:  # fmt: skip
     """Write a GGUF LoRA adapter that llama.cpp loads with `Llama(lora_path=...)`.
 
-    dtype "f16" halves the file; "f32" keeps the trained values exactly. `answer_format` is stored
-    under `ANSWER_FORMAT_KEY` (llama.cpp ignores keys it does not know).
+    dtype "f16" halves the file; "f32" keeps the trained values exactly. `answer_format` and `scene_format`
+    are stored under `ANSWER_FORMAT_KEY` and `SCENE_FORMAT_KEY` (llama.cpp ignores keys it does not know).
     """
     import gguf
 
-    from planner.models import ANSWER_FORMAT_KEY
+    from planner.models import ANSWER_FORMAT_KEY, SCENE_FORMAT_KEY
 
     np_dtype = {"f16": np.float16, "f32": np.float32}[dtype]
     path = Path(path)
@@ -318,6 +318,7 @@ def write_lora_adapter(path: str | Path, hp: HParams, spec: LoraSpec, lora_param
     writer.add_string(gguf.Keys.Adapter.TYPE, "lora")
     writer.add_float32(gguf.Keys.Adapter.LORA_ALPHA, float(spec.alpha))
     writer.add_string(ANSWER_FORMAT_KEY, answer_format)
+    writer.add_string(SCENE_FORMAT_KEY, scene_format)
     start = lora_start(hp, spec)
     for target in spec.targets:
         a_all, b_all = np.asarray(lora_params[target]["a"]), np.asarray(lora_params[target]["b"])

@@ -39,8 +39,9 @@ from planner.base import BackendError, PlanResult
 from planner.cache import PlanCache, plan_key
 from planner.decoding import DecodeConfig, Generation, decode, grammar_for
 from planner.grammar import GrammarError, PlanLanguage, to_gbnf
-from planner.models import ModelError, adapter_answer_format, file_sha256, resolve_adapter, resolve_model
-from planner.prompt import COMPACT_PROMPT_VERSION, PROMPT_VERSION, EXAMPLE_SCENES, compact_messages, plan_messages
+from planner.models import ModelError, adapter_answer_format, adapter_scene_format, file_sha256, resolve_adapter, resolve_model
+from planner.prompt import (COMPACT_PROMPT_VERSION, EXAMPLE_SCENES, PROMPT_VERSION, SCENE_FORMATS, compact_messages,
+                            plan_messages)
 from planner.reach import REACH_PREFIX, format_reach
 from planner.scene_io import canonical_text, parse_scene
 
@@ -148,6 +149,10 @@ class LlamaCppPlanner:
         self.adapter_path = resolve_adapter(config.adapter, self.model_path)
         # what the adapter's model writes before its plan (planner/reach.py); the base model writes the plan alone
         self.answer_format = adapter_answer_format(self.adapter_path) if self.adapter_path is not None else "plan"
+        self.scene_format = adapter_scene_format(self.adapter_path) if self.adapter_path is not None else "text"
+        if self.scene_format not in SCENE_FORMATS:
+            raise ModelError(f"adapter {self.adapter_path}: unknown scene format {self.scene_format!r} "
+                             f"(this planner writes {', '.join(SCENE_FORMATS)})")
         self.name = f"llama.cpp:{self.model_label}:{config.decode.mode}"
         if not llama_available():
             raise ModelError("llama-cpp-python is not installed: pip install 'jaxgrid-planner[planner]'")
@@ -197,7 +202,7 @@ class LlamaCppPlanner:
 
     def prompt(self, text: str) -> list[dict]:
         """The first chat of a plan: the compact prompt with an adapter (what it was trained on), else the few-shot one."""
-        return compact_messages(text) if self.adapter_path is not None else plan_messages(text)
+        return compact_messages(text, self.scene_format) if self.adapter_path is not None else plan_messages(text)
 
     # -- prompt --------------------------------------------------------------------------
     def _token_text(self, token: int) -> str:

@@ -107,15 +107,26 @@ def resolve_adapter(adapter: str | Path | None, model_path: Path) -> Path | None
 
 
 ANSWER_FORMAT_KEY = "jaxgrid.answer_format"  # adapter metadata: what the model was trained to write (planner/reach.py)
+SCENE_FORMAT_KEY = "jaxgrid.scene_format"  # adapter metadata: how its prompt writes the scene (planner.prompt.SCENE_FORMATS)
+
+
+def _adapter_string(path: Path, key: str, default: str) -> str:
+    import gguf
+
+    field = gguf.GGUFReader(str(path)).fields.get(key)
+    return default if field is None else str(field.contents())
 
 
 def adapter_answer_format(path: Path) -> str:
     """What an adapter's model writes (planner/reach.py's formats): its `ANSWER_FORMAT_KEY`, or "plan" for adapters
     written before the key existed."""
-    import gguf
+    return _adapter_string(path, ANSWER_FORMAT_KEY, "plan")
 
-    field = gguf.GGUFReader(str(path)).fields.get(ANSWER_FORMAT_KEY)
-    return "plan" if field is None else str(field.contents())
+
+def adapter_scene_format(path: Path) -> str:
+    """How an adapter's prompt writes the scene: its `SCENE_FORMAT_KEY`, or "text" for adapters written before the key
+    existed."""
+    return _adapter_string(path, SCENE_FORMAT_KEY, "text")
 
 
 def file_sha256(path: Path) -> str:

@@ -9,10 +9,10 @@ Bump `PROMPT_VERSION` whenever the text changes: it is part of the plan-cache ke
 
 from __future__ import annotations
 
-from jaxgrid.scene import Door, Scene, scene_text
+from jaxgrid.scene import HEADERS, Door, Scene, scene_text
 
 from planner.base import format_plan
-from planner.scene_io import canonical_text
+from planner.scene_io import canonical_text, parse_scene
 from planner.symbolic import shortest_plan
 from planner.verify import VerifyResult
 
@@ -123,9 +123,39 @@ COMPACT_PROMPT_VERSION = "c1"
 COMPACT_SYSTEM = "Write the shortest plan for the robot as numbered steps."
 
 
-def compact_messages(scene_text_: str) -> list[dict]:
-    """The chat of the compact prompt (system instruction + scene), for a fine-tuned model."""
-    return [{"role": "system", "content": COMPACT_SYSTEM}, {"role": "user", "content": model_scene(scene_text_)}]
+# How the compact prompt writes the scene (an adapter's `SCENE_FORMAT_KEY`): "text" is the scene text itself;
+# "doors_by_room" lists each door among the items of both rooms it joins, with its lock state and the room on
+# its other side, so that what the robot's room leads to is written next to the room (a reformatting of the
+# same facts; nothing is inferred).
+SCENE_FORMATS = ("text", "doors_by_room")
+
+
+def doors_by_room(text: str) -> str:
+    """The scene of `text` with its door lines moved into the rooms: each room's items, then one line per door of
+    the room ("- locked grey door to the lower left room"), in description order. One room: the text unchanged."""
+    scene = parse_scene(text)
+    if scene.n_rooms == 1:
+        return scene_text(scene)
+    lines = ["The scene contains:", HEADERS[scene.n_rooms]]
+    for room in scene.rooms:
+        lines.append(f"{room[0].upper()}{room[1:]} room contains:")
+        if room == scene.agent_room:
+            lines.append("- robot")
+        lines += [f"- {item}" for item in scene.objects.get(room, ())]
+        for door in scene.doors:
+            if room in door.rooms:
+                other = door.rooms[1] if door.rooms[0] == room else door.rooms[0]
+                lines.append(f"- {'locked' if door.locked else 'unlocked'} {door.colour} door to the {other} room")
+    lines.append(f"Mission: {scene.mission}")
+    return "\n".join(lines)
+
+
+def compact_messages(scene_text_: str, scene_format: str = "text") -> list[dict]:
+    """The chat of the compact prompt (system instruction + scene in `scene_format`), for a fine-tuned model."""
+    if scene_format not in SCENE_FORMATS:
+        raise ValueError(f"scene_format must be one of {SCENE_FORMATS}, got {scene_format!r}")
+    scene = model_scene(scene_text_) if scene_format == "text" else doors_by_room(scene_text_).lower()
+    return [{"role": "system", "content": COMPACT_SYSTEM}, {"role": "user", "content": scene}]
 
 
 def repair_message(result: VerifyResult) -> dict:

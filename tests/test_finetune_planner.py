@@ -47,6 +47,8 @@ def test_config_refuses_bad_values():
         ft.FinetuneConfig(one_step_share=1.5)
     with pytest.raises(ValueError, match="answer_format"):
         ft.FinetuneConfig(answer_format="essay")
+    with pytest.raises(ValueError, match="scene_format"):
+        ft.FinetuneConfig(scene_format="doors")
     for rooms in ("4,4", "1,4", "three", ""):
         with pytest.raises(ValueError, match="main_rooms"):
             ft.FinetuneConfig(main_rooms=rooms)
@@ -60,6 +62,7 @@ def test_config_refuses_bad_values():
         (["--lora-targets", "q,nope"], "targets"),
         (["--seed", "0"], "benchmark"),
         (["--answer-format", "essay"], "answer_format"),
+        (["--scene-format", "doors"], "scene_format"),
         (["--main-rooms", "5"], "main_rooms"),
         (["--steps", "0"], "--steps"),
         (["--base", "/nonexistent.gguf"], "does not exist"),
@@ -97,6 +100,9 @@ def test_training_prompt_is_the_backends_compact_prompt():
     reach = planner_data.encode(tok, scene.text, scene.expected, answer_format="reach")
     assert reach.prompt == e.prompt and reach.answer[-1] == tok.token_eos()
     assert tok.detokenize(list(reach.answer[:-1])).decode() == format_answer(parse_scene(scene.text), scene.expected, "reach")
+    rooms = planner_data.encode(tok, scene.text, scene.expected, scene_format="doors_by_room")
+    assert list(rooms.prompt) == chat_tokens(tok, compact_messages(scene.text, "doors_by_room")) != list(e.prompt)
+    assert rooms.answer == e.answer
 
 
 @pytest.mark.slow  # compiles the generator for two worlds (~45 s on 2 busy cores)

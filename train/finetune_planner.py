@@ -79,6 +79,8 @@ class FinetuneConfig:
     seed: int = cli.config_field(1, "scene and initialisation seed (the held-out scenes use seed + 1000)")
     answer_format: str = cli.config_field("plan", "what the model learns to write: 'plan', or 'reach' (the rooms the "
                                           "robot can walk to, then the plan; planner/reach.py); stored in the adapter")
+    scene_format: str = cli.config_field("text", "how the prompt writes the scene: 'text' (as given), or 'doors_by_room' "
+                                         "(each door listed in both rooms it joins; planner/prompt.py); stored in the adapter")
 
     def __post_init__(self):
         for name in ("examples", "epochs", "heldout", "batch_size", "lora_rank", "lora_layers", "eval_every"):
@@ -97,6 +99,10 @@ class FinetuneConfig:
 
         if self.answer_format not in ANSWER_FORMATS:
             raise ValueError(f"answer_format must be one of {ANSWER_FORMATS}, got {self.answer_format!r}")
+        from planner.prompt import SCENE_FORMATS
+
+        if self.scene_format not in SCENE_FORMATS:
+            raise ValueError(f"scene_format must be one of {SCENE_FORMATS}, got {self.scene_format!r}")
 
     @property
     def main_room_counts(self) -> tuple[int, ...]:
@@ -232,9 +238,9 @@ def prepare(cfg: FinetuneConfig, log=print, resume: bool = False) -> Prepared:
                   main_rooms=cfg.main_room_counts)
     heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, exclude=exclude, **shares)
     train_pairs = labelled_scenes(cfg.examples, cfg.seed, exclude=exclude, **shares)
-    fmt = cfg.answer_format
-    out = Prepared(base, hp, params, [encode(tok, t, p, fmt) for t, p in train_pairs],
-                   [encode(tok, t, p, fmt) for t, p in heldout_pairs], init_lora)
+    fmt = dict(answer_format=cfg.answer_format, scene_format=cfg.scene_format)
+    out = Prepared(base, hp, params, [encode(tok, t, p, **fmt) for t, p in train_pairs],
+                   [encode(tok, t, p, **fmt) for t, p in heldout_pairs], init_lora)
     lengths = np.array([len(e.prompt) + len(e.answer) for e in out.data])
     plan_lengths = np.bincount([e.steps for e in out.data])
     log(f"{TAG} {base.name}: {hp.n_layer} blocks, LoRA rank {spec.rank} on {','.join(spec.targets)} of the upper "
@@ -323,7 +329,7 @@ def train(cfg: FinetuneConfig, out: str, resume: bool = False, steps: int | None
         ckpt.save(Path(out) / ckpt.CKPT_DIR, step, lora, config, dict(step=step, wall_s=wall, command=command,
                   eval=last_eval), opt_state=opt_state, max_to_keep=2)  # fmt: skip
         gm.write_lora_adapter(Path(out) / ADAPTER_FILE, hp, spec, jax.tree.map(np.asarray, lora),
-                              answer_format=cfg.answer_format)
+                              answer_format=cfg.answer_format, scene_format=cfg.scene_format)
 
     def run_eval(step: int, wall: float):
         nonlocal last_eval

@@ -106,14 +106,15 @@ class Encoded:
     steps: int
 
 
-def encode(tok, text: str, plan: tuple, answer_format: str = "plan") -> Encoded:
-    """The example of (scene text, plan); `answer_format` "reach" puts the reach line (planner/reach.py) before the plan."""
+def encode(tok, text: str, plan: tuple, answer_format: str = "plan", scene_format: str = "text") -> Encoded:
+    """The example of (scene text, plan); `answer_format` "reach" puts the reach line (planner/reach.py) before the plan,
+    `scene_format` is how the prompt writes the scene (planner.prompt.SCENE_FORMATS)."""
     from planner.llama import chat_tokens
     from planner.prompt import compact_messages
     from planner.reach import format_answer
     from planner.scene_io import parse_scene
 
-    prompt = chat_tokens(tok, compact_messages(text))
+    prompt = chat_tokens(tok, compact_messages(text, scene_format))
     answer_text = format_answer(parse_scene(text), plan, answer_format)
     answer = tok.tokenize(answer_text.encode("utf-8"), add_bos=False, special=False) + [tok.token_eos()]
     return Encoded(tuple(prompt), tuple(answer), len(plan))
