@@ -150,24 +150,32 @@ def test_a_gguf_reader_is_shared_until_its_file_changes(tmp_path):
 
 @pytest.mark.slow  # loads the embedded model and writes two adapters (~10 s)
 def test_an_adapters_scene_format_is_the_prompt_it_gets(tmp_path):
-    """The adapter's metadata says how its prompt writes the scene: the committed adapter (written before the key
-    existed) gets the text as it is, a doors_by_room one the reformatted scene, an unknown format a clear error."""
+    """The adapter's metadata says how its prompt writes the scene: an adapter written before the key existed gets
+    the text as it is, a doors_by_room one the reformatted scene, an unknown format a clear error."""
     path = embedded_model_or_skip()
-    pytest.importorskip("gguf")
+    gguf = pytest.importorskip("gguf")
     import jax
+    import numpy as np
 
     from planner import gguf_model as gm
     from planner.llama import LlamaConfig, LlamaCppPlanner
     from planner.models import PACKAGED_ADAPTER, adapter_scene_format
     from planner.paper import paper_scenes
-    from planner.prompt import compact_messages
+    from planner.prompt import SCENE_FORMATS, compact_messages
 
     hp = gm.read_hparams(gm.open_reader(path))
     spec = gm.LoraSpec(rank=2, alpha=2.0, n_layers=1, targets=("q",))
     shapes = {"layers": {"q": jax.ShapeDtypeStruct((hp.n_layer, hp.n_embd, hp.n_embd), "float32")}}
     lora = gm.init_lora(jax.random.key(0), hp, shapes, spec)
     rooms = gm.write_lora_adapter(tmp_path / "rooms.gguf", hp, spec, lora, scene_format="doors_by_room")
-    assert adapter_scene_format(rooms) == "doors_by_room" and adapter_scene_format(PACKAGED_ADAPTER) == "text"
+    assert adapter_scene_format(rooms) == "doors_by_room" and adapter_scene_format(PACKAGED_ADAPTER) in SCENE_FORMATS
+    legacy = tmp_path / "legacy.gguf"  # an adapter written before the key existed: the text as it is
+    writer = gguf.GGUFWriter(str(legacy), hp.arch)
+    writer.add_tensor("t", np.zeros(4, np.float32))
+    for part in (writer.write_header_to_file, writer.write_kv_data_to_file, writer.write_tensors_to_file):
+        part()
+    writer.close()
+    assert adapter_scene_format(legacy) == "text"
     text = paper_scenes()[14].text
     planner = LlamaCppPlanner(LlamaConfig(adapter=str(rooms)))
     assert planner.scene_format == "doors_by_room" and planner.prompt(text) == compact_messages(text, "doors_by_room")
