@@ -85,12 +85,17 @@ def scene_text(scene: Scene) -> str:
     else:
         lines += [_door_line(door, scene.n_rooms) for door in scene.doors]
         for room in scene.rooms:
-            lines.append(f"{room[0].upper()}{room[1:]} room contains:")
-            if room == scene.agent_room:
-                lines.append("- robot")
-            lines += [f"- {item}" for item in scene.objects.get(room, ())]
+            lines += room_lines(scene, room)
     lines.append(f"Mission: {scene.mission}")
     return "\n".join(lines)
+
+
+def room_lines(scene: Scene, room: str) -> list[str]:
+    """One room's block of a several-room scene text: its "... room contains:" line, the robot, its items."""
+    lines = [f"{room[0].upper()}{room[1:]} room contains:"]
+    if room == scene.agent_room:
+        lines.append("- robot")
+    return lines + [f"- {item}" for item in scene.objects.get(room, ())]
 
 
 def _item_name(obj_type: int, colour: int) -> str:

@@ -9,7 +9,7 @@ Bump `PROMPT_VERSION` whenever the text changes: it is part of the plan-cache ke
 
 from __future__ import annotations
 
-from jaxgrid.scene import HEADERS, Door, Scene, scene_text
+from jaxgrid.scene import HEADERS, Door, Scene, room_lines, scene_text
 
 from planner.base import format_plan
 from planner.scene_io import canonical_text, parse_scene
@@ -138,10 +138,7 @@ def doors_by_room(text: str) -> str:
         return scene_text(scene)
     lines = ["The scene contains:", HEADERS[scene.n_rooms]]
     for room in scene.rooms:
-        lines.append(f"{room[0].upper()}{room[1:]} room contains:")
-        if room == scene.agent_room:
-            lines.append("- robot")
-        lines += [f"- {item}" for item in scene.objects.get(room, ())]
+        lines += room_lines(scene, room)
         for door in scene.doors:
             if room in door.rooms:
                 other = door.rooms[1] if door.rooms[0] == room else door.rooms[0]
