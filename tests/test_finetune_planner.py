@@ -45,6 +45,8 @@ def test_config_refuses_bad_values():
         ft.FinetuneConfig(seed=0)
     with pytest.raises(ValueError, match="one_step_share"):
         ft.FinetuneConfig(one_step_share=1.5)
+    with pytest.raises(ValueError, match="main_p_locked"):
+        ft.FinetuneConfig(main_p_locked=-0.1)
     with pytest.raises(ValueError, match="answer_format"):
         ft.FinetuneConfig(answer_format="essay")
     with pytest.raises(ValueError, match="scene_format"):
@@ -127,8 +129,13 @@ def test_main_rooms_draws_the_main_worlds_scenes_from_those_room_counts(monkeypa
     monkeypatch.setattr(planner_data, "GENERATOR_BATCH", 128)
     pairs = planner_data.labelled_scenes(12, seed=5, one_step_share=0.5, all_kinds_share=0.0, exclude=set(),
                                          main_share=1.0, main_rooms=(4,))  # fmt: skip
-    assert len(pairs) == 12 and {parse_scene(t).n_rooms for t, _ in pairs} == {4}
+    scenes = [parse_scene(t) for t, _ in pairs]
+    assert len(pairs) == 12 and {s.n_rooms for s in scenes} == {4}
     assert sum(len(p) == 1 for _, p in pairs) == 6
+    assert any(not d.locked for s in scenes for d in s.doors)  # the main job's world: doors locked with p = 0.5
+    locked = planner_data.labelled_scenes(12, seed=5, one_step_share=0.5, all_kinds_share=0.0, exclude=set(),
+                                          main_share=1.0, main_rooms=(4,), main_p_locked=1.0)  # fmt: skip
+    assert all(d.locked for t, _ in locked for d in parse_scene(t).doors)
 
 
 def _paper_pairs(n, seed, *_args, **_kw):

@@ -19,13 +19,16 @@ BENCHMARK_SEED, BENCHMARK_SCENES = 0, 1000  # benchmarks/planner.py's generated 
 GENERATOR_BATCH = 2000  # scenes drawn per generator call while filling the shares
 
 
-def world_params(main_rooms: tuple[int, ...] | None = None) -> dict:
+def world_params(main_rooms: tuple[int, ...] | None = None, main_p_locked: float | None = None) -> dict:
     """The worlds scenes come from: go-to-goal complex missions with decoy doors ("goal"), every subtask kind
     behind locked doors ("kinds"), and the main job's own world ("main": complex missions, no decoys), drawn
-    from `main_rooms` room counts (None: the main job's own, 2-4)."""
+    from `main_rooms` room counts with doors locked with probability `main_p_locked` (None: the main job's own,
+    2-4 rooms, 0.5)."""
     import jaxgrid
 
     main = {} if main_rooms is None else dict(room_counts=tuple(main_rooms))
+    if main_p_locked is not None:
+        main["p_locked"] = float(main_p_locked)
     return dict(goal=jaxgrid.params_for_task("complex", room_counts=(1, 2, 3, 4), decoy_doors=True),
                 kinds=jaxgrid.EnvParams(room_counts=(1, 2, 3, 4), all_doors_open=False, decoy_doors=True),
                 main=jaxgrid.params_for_task("complex", **main))  # fmt: skip
@@ -58,15 +61,16 @@ def excluded_texts() -> set[str]:
 
 
 def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: float, exclude: set[str],
-                    main_share: float = 0.0, main_rooms: tuple[int, ...] | None = None) -> list[tuple[str, tuple]]:  # fmt: skip
+                    main_share: float = 0.0, main_rooms: tuple[int, ...] | None = None,
+                    main_p_locked: float | None = None) -> list[tuple[str, tuple]]:  # fmt: skip
     """`n` distinct (scene text, shortest plan) pairs, with the asked shares of one-step plans, of any-subtask
-    worlds, and of the go-to-goal scenes that come from the main job's world (`main_rooms`: see world_params); texts in
-    `exclude` are skipped (and every chosen text is added to it)."""
+    worlds, and of the go-to-goal scenes that come from the main job's world (`main_rooms`, `main_p_locked`: see
+    world_params); texts in `exclude` are skipped (and every chosen text is added to it)."""
     from jaxgrid.scene import scene_text
     from planner.scene_io import canonical_text
     from planner.symbolic import shortest_plan
 
-    worlds = world_params(main_rooms)
+    worlds = world_params(main_rooms, main_p_locked)
     n_kinds = round(n * all_kinds_share)
     n_main = round((n - n_kinds) * main_share)
     want = {}
