@@ -182,3 +182,30 @@ def test_an_adapters_scene_format_is_the_prompt_it_gets(tmp_path):
     bogus = gm.write_lora_adapter(tmp_path / "bogus.gguf", hp, spec, lora, scene_format="pictures")
     with pytest.raises(ModelError, match="unknown scene format 'pictures'"):
         LlamaCppPlanner(LlamaConfig(adapter=str(bogus)))
+
+
+@pytest.mark.slow  # compiles the generator and plans 40 scenes with the embedded model (~40 s)
+def test_the_committed_adapter_plans_multi_step_scenes_by_itself():
+    """The headline of planner/README.md: under a grammar that only spells (`present`), with no repair and no fallback,
+    the committed adapter's first plan is valid and shortest on the benchmark's held-out generated scenes, the
+    multi-step ones included (the base model answers "go to goal" on every one of those)."""
+    embedded_model_or_skip()
+    from benchmarks.planner import generated_cases
+    from planner.decoding import DecodeConfig
+    from planner.llama import LlamaConfig, LlamaCppPlanner
+    from planner.models import PACKAGED_ADAPTER
+    from planner.verify import verify
+
+    planner = LlamaCppPlanner(LlamaConfig(adapter="default", decoder="choices"))
+    planner = planner.with_decode(DecodeConfig(mode="grammar", grammar_steps="present", repairs=0))
+    assert planner.adapter_path == PACKAGED_ADAPTER and planner.config.decoder == "choices"
+    right = {True: 0, False: 0}
+    scenes = {True: 0, False: 0}
+    for case in generated_cases(40, 0):
+        result = planner.plan(case.text)
+        one_step = len(case.reference) == 1
+        scenes[one_step] += 1
+        ok = result.path == "llm_first_try" and verify(result.steps, case.truth).ok
+        right[one_step] += ok and len(result.steps) == len(case.reference)
+    assert scenes[False] >= 8  # the first 40 scenes hold multi-step ones to judge
+    assert right[True] >= scenes[True] - 1 and right[False] >= scenes[False] - 1, (right, scenes)
