@@ -5,6 +5,8 @@ The model-free parts run everywhere; the tokenizer tests skip without llama-cpp-
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from train import finetune_planner as ft
 from train import planner_data
@@ -47,6 +49,8 @@ def test_config_refuses_bad_values():
         ft.FinetuneConfig(one_step_share=1.5)
     with pytest.raises(ValueError, match="main_p_locked"):
         ft.FinetuneConfig(main_p_locked=-0.1)
+    with pytest.raises(ValueError, match="clutter_share"):
+        ft.FinetuneConfig(clutter_share=2.0)
     with pytest.raises(ValueError, match="answer_format"):
         ft.FinetuneConfig(answer_format="essay")
     with pytest.raises(ValueError, match="scene_format"):
@@ -122,6 +126,33 @@ def test_labelled_scenes_have_the_shares_and_skip_excluded_texts(monkeypatch):
     assert not {canonical_text(t) for t, _ in again} & {canonical_text(t) for t, _ in first[:10]}
 
 
+@settings(max_examples=60, deadline=None)
+@given(index=st.integers(0, 14), seed=st.integers(0, 2**32 - 1))
+def test_clutter_adds_distractors_that_open_nothing_and_change_no_plan(index, seed):
+    from jaxgrid.scene import scene_text
+    from planner.paper import paper_scenes
+    from planner.scene_io import parse_scene
+    from planner.symbolic import shortest_plan
+
+    scene = parse_scene(paper_scenes()[index].text)
+    cluttered = planner_data.with_clutter(scene, np.random.default_rng(seed))
+    added = []
+    for room in scene.rooms:
+        before, after = list(scene.objects.get(room, ())), list(cluttered.objects[room])
+        kept = iter(after)
+        assert all(item in kept for item in before)  # every object stays, in its order
+        added += [item for item in after if item not in before]
+    assert 1 <= len(added) <= planner_data.CLUTTER_MAX
+    everything = [item for items in cluttered.objects.values() for item in items]
+    assert len(set(everything)) == len(everything)  # (type, colour) stays unique
+    door_colours = {d.colour for d in scene.doors} | {i.split()[0] for i in everything if i.endswith(" door")}
+    assert not {i for i in added if not i.endswith(" ball") and i.split()[0] in door_colours}
+    assert (cluttered.rooms, cluttered.doors, cluttered.agent_room, cluttered.mission) == (
+        scene.rooms, scene.doors, scene.agent_room, scene.mission)  # fmt: skip
+    assert shortest_plan(cluttered) == shortest_plan(scene)
+    assert parse_scene(scene_text(cluttered)) == cluttered
+
+
 @pytest.mark.slow  # compiles the generator for the main job's world (~15 s)
 def test_main_rooms_draws_the_main_worlds_scenes_from_those_room_counts(monkeypatch):
     from planner.scene_io import parse_scene
@@ -136,6 +167,11 @@ def test_main_rooms_draws_the_main_worlds_scenes_from_those_room_counts(monkeypa
     locked = planner_data.labelled_scenes(12, seed=5, one_step_share=0.5, all_kinds_share=0.0, exclude=set(),
                                           main_share=1.0, main_rooms=(4,), main_p_locked=1.0)  # fmt: skip
     assert all(d.locked for t, _ in locked for d in parse_scene(t).doors)
+    cluttered = planner_data.labelled_scenes(12, seed=5, one_step_share=0.5, all_kinds_share=0.0, exclude=set(),
+                                             main_share=1.0, main_rooms=(4,), clutter_share=1.0)  # fmt: skip
+    assert [p for _, p in cluttered] == [p for _, p in pairs]  # the same scenes drawn, the same plans
+    n_objects = [sum(map(len, parse_scene(t).objects.values())) for t, _ in pairs + cluttered]
+    assert all(0 < c - p <= planner_data.CLUTTER_MAX for p, c in zip(n_objects[:12], n_objects[12:]))
 
 
 def _paper_pairs(n, seed, *_args, **_kw):

@@ -60,12 +60,33 @@ def excluded_texts() -> set[str]:
     return out | {canonical_text(scene_text(s)) for s in bench}
 
 
+CLUTTER_MAX = 3  # distractor objects added to a cluttered scene: 1 to this many
+
+
+def with_clutter(scene, rng: np.random.Generator):
+    """`scene` with 1-`CLUTTER_MAX` distractor objects in random rooms and list positions: balls, and keys and boxes in
+    colours no door has (so no key opens anything and no box can be read as holding one; the shortest plan stays
+    the same). The generator adds few random objects to rooms that hold keys or the goal; the paper's scenes have more."""
+    from jaxgrid.constants import COLOURS
+
+    present = {item for items in scene.objects.values() for item in items} | {scene.carrying}
+    door_colours = {d.colour for d in scene.doors} | {item.split()[0] for item in present if item and item.endswith(" door")}
+    candidates = [f"{c} ball" for c in COLOURS] + [f"{c} {t}" for c in COLOURS if c not in door_colours for t in ("key", "box")]
+    candidates = [item for item in candidates if item not in present]
+    objects = {room: list(scene.objects.get(room, ())) for room in scene.rooms}
+    for item in rng.permutation(candidates)[: rng.integers(1, CLUTTER_MAX + 1)]:
+        room = scene.rooms[rng.integers(len(scene.rooms))]
+        objects[room].insert(rng.integers(len(objects[room]) + 1), str(item))
+    return dataclasses.replace(scene, objects={room: tuple(items) for room, items in objects.items()})
+
+
 def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: float, exclude: set[str],
                     main_share: float = 0.0, main_rooms: tuple[int, ...] | None = None,
-                    main_p_locked: float | None = None) -> list[tuple[str, tuple]]:  # fmt: skip
+                    main_p_locked: float | None = None, clutter_share: float = 0.0) -> list[tuple[str, tuple]]:  # fmt: skip
     """`n` distinct (scene text, shortest plan) pairs, with the asked shares of one-step plans, of any-subtask
     worlds, and of the go-to-goal scenes that come from the main job's world (`main_rooms`, `main_p_locked`: see
-    world_params); texts in `exclude` are skipped (and every chosen text is added to it)."""
+    world_params); go-to-goal scenes get distractor objects (`with_clutter`) with probability `clutter_share`;
+    texts in `exclude` are skipped (and every chosen text is added to it)."""
     from jaxgrid.scene import scene_text
     from planner.scene_io import canonical_text
     from planner.symbolic import shortest_plan
@@ -84,8 +105,12 @@ def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: f
             if all(len(got[world, one]) >= want[world, one] for one in (True, False)):
                 continue
             offset = WORLD_SEED_OFFSET[world] + rounds * (1 if world == "main" else 2)
+            clutter_rng = np.random.default_rng((seed, offset))
             for scene in generated_scenes(worlds[world], seed * 1_000_003 + offset, GENERATOR_BATCH):
                 plan = shortest_plan(scene)
+                if world != "kinds" and clutter_share > 0 and clutter_rng.random() < clutter_share:
+                    cluttered = with_clutter(scene, clutter_rng)
+                    scene = cluttered if shortest_plan(cluttered) == plan else scene
                 text = scene_text(scene)
                 key = canonical_text(text)
                 bucket = (world, plan is not None and len(plan) == 1)
