@@ -337,9 +337,13 @@ def test_benchmark_end_to_end(tmp_path, capsys):
     ran = [r for r in records if not r.get("skipped")]
     assert {r["executor"] for r in ran} == {"oracle"} and len(ran) == n_planners
     for r in ran:
-        assert r["episodes"] == E and r["success_rate"] == 1.0 and 60 < r["mean_reward_x100"] <= 100
+        assert r["episodes"] == E and 0 <= r["mean_reward_x100"] <= 100 and len(r["first10_rewards"]) == E
         assert r["mean_reward_x100_ci95"][0] <= r["mean_reward_x100"] <= r["mean_reward_x100_ci95"][1]
-        assert r["exec_s"] > 0 and r["plan_s"] >= 0 and r["failed"] == 0 and len(r["first10_rewards"]) == E
+        assert r["exec_s"] > 0 and r["plan_s"] >= 0
+        if r["planner_mode"] == "grammar":  # unchecked plans: the oracle carries out every valid one, so only those fail
+            assert r["failed"] <= E - r["first_try_valid"] and r["success_rate"] == pytest.approx(1 - r["failed"] / E)
+        else:  # symbolic and verified plans are valid: with the oracle executing them every episode succeeds
+            assert r["success_rate"] == 1.0 and r["failed"] == 0 and 60 < r["mean_reward_x100"]
         if r["planner_mode"] != "symbolic":  # the defaults: the committed adapter, a grammar that only spells
             assert r["planner_adapter"] == PACKAGED_ADAPTER.name and r["grammar_steps"] == "present"
             assert 0 <= r["first_try_shortest"] <= r["first_try_valid"] <= E
