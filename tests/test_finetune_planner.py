@@ -51,6 +51,8 @@ def test_config_refuses_bad_values():
         ft.FinetuneConfig(main_p_locked=-0.1)
     with pytest.raises(ValueError, match="clutter_share"):
         ft.FinetuneConfig(clutter_share=2.0)
+    with pytest.raises(ValueError, match="long_share"):
+        ft.FinetuneConfig(long_share=1.5)
     with pytest.raises(ValueError, match="answer_format"):
         ft.FinetuneConfig(answer_format="essay")
     with pytest.raises(ValueError, match="scene_format"):
@@ -172,6 +174,10 @@ def test_main_rooms_draws_the_main_worlds_scenes_from_those_room_counts(monkeypa
     assert [p for _, p in cluttered] == [p for _, p in pairs]  # the same scenes drawn, the same plans
     n_objects = [sum(map(len, parse_scene(t).objects.values())) for t, _ in pairs + cluttered]
     assert all(0 < c - p <= planner_data.CLUTTER_MAX for p, c in zip(n_objects[:12], n_objects[12:]))
+    long = planner_data.labelled_scenes(12, seed=5, one_step_share=0.5, all_kinds_share=0.0, exclude=set(),
+                                        main_share=1.0, main_rooms=(4,), long_share=0.5)  # fmt: skip
+    lengths = sorted(len(p) for _, p in long)
+    assert lengths.count(1) == 6 and sum(n >= planner_data.LONG_PLAN for n in lengths) == 3  # half the 6 multi-step
 
 
 def _paper_pairs(n, seed, *_args, **_kw):

@@ -68,6 +68,8 @@ class FinetuneConfig:
                                             "(the main job's: 0.5; higher draws more chains of locked doors)")
     clutter_share: float = cli.config_field(0.0, "share of the go-to-goal scenes given 1-3 distractor objects (balls, and "
                                             "keys and boxes of colours no door has; planner_data.with_clutter)")
+    long_share: float = cli.config_field(0.0, "share of the main job's world's multi-step scenes whose plans have 5 or "
+                                         "more steps (the generator makes ~2%; planner_data.LONG_PLAN)")
     batch_size: int = cli.config_field(8, "examples per step")
     lr: float = cli.config_field(1e-3, "AdamW peak learning rate (linear warm-up, cosine decay to 10%)")
     warmup_steps: int = cli.config_field(20, "linear warm-up steps")
@@ -90,7 +92,7 @@ class FinetuneConfig:
         for name in ("examples", "epochs", "heldout", "batch_size", "lora_rank", "lora_layers", "eval_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("one_step_share", "all_kinds_share", "main_share", "main_p_locked", "clutter_share"):
+        for name in ("one_step_share", "all_kinds_share", "main_share", "main_p_locked", "clutter_share", "long_share"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         self.main_room_counts  # validates the room counts
@@ -239,7 +241,8 @@ def prepare(cfg: FinetuneConfig, log=print, resume: bool = False) -> Prepared:
     init_lora = start_adapter(cfg.init_adapter, hp, spec, jax.random.key(cfg.seed)) if cfg.init_adapter and not resume else None
     exclude = excluded_texts()
     shares = dict(one_step_share=cfg.one_step_share, all_kinds_share=cfg.all_kinds_share, main_share=cfg.main_share,
-                  main_rooms=cfg.main_room_counts, main_p_locked=cfg.main_p_locked, clutter_share=cfg.clutter_share)
+                  main_rooms=cfg.main_room_counts, main_p_locked=cfg.main_p_locked, clutter_share=cfg.clutter_share,
+                  long_share=cfg.long_share)
     heldout_pairs = labelled_scenes(cfg.heldout, cfg.seed + 1000, exclude=exclude, **shares)
     train_pairs = labelled_scenes(cfg.examples, cfg.seed, exclude=exclude, **shares)
     fmt = dict(answer_format=cfg.answer_format, scene_format=cfg.scene_format)

@@ -60,6 +60,7 @@ def excluded_texts() -> set[str]:
     return out | {canonical_text(scene_text(s)) for s in bench}
 
 
+LONG_PLAN = 5  # plans of this many steps or more are "long" (labelled_scenes' long_share)
 CLUTTER_MAX = 3  # distractor objects added to a cluttered scene: 1 to this many
 
 
@@ -82,11 +83,13 @@ def with_clutter(scene, rng: np.random.Generator):
 
 def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: float, exclude: set[str],
                     main_share: float = 0.0, main_rooms: tuple[int, ...] | None = None,
-                    main_p_locked: float | None = None, clutter_share: float = 0.0) -> list[tuple[str, tuple]]:  # fmt: skip
+                    main_p_locked: float | None = None, clutter_share: float = 0.0,
+                    long_share: float = 0.0) -> list[tuple[str, tuple]]:  # fmt: skip
     """`n` distinct (scene text, shortest plan) pairs, with the asked shares of one-step plans, of any-subtask
     worlds, and of the go-to-goal scenes that come from the main job's world (`main_rooms`, `main_p_locked`: see
     world_params); go-to-goal scenes get distractor objects (`with_clutter`) with probability `clutter_share`;
-    texts in `exclude` are skipped (and every chosen text is added to it)."""
+    `long_share` of the main world's multi-step scenes have plans of at least `LONG_PLAN` steps (the generator
+    makes few); texts in `exclude` are skipped (and every chosen text is added to it)."""
     from jaxgrid.scene import scene_text
     from planner.scene_io import canonical_text
     from planner.symbolic import shortest_plan
@@ -97,12 +100,13 @@ def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: f
     want = {}
     for world, count in (("kinds", n_kinds), ("goal", n - n_kinds - n_main), ("main", n_main)):
         one = round(count * one_step_share)
-        want[world, True], want[world, False] = one, count - one
+        long = round((count - one) * long_share) if world == "main" else 0
+        want[world, "one"], want[world, "multi"], want[world, "long"] = one, count - one - long, long
     got = {k: [] for k in want}
     rounds = 0
     while any(len(got[k]) < want[k] for k in want):
         for world in ("goal", "kinds", "main"):
-            if all(len(got[world, one]) >= want[world, one] for one in (True, False)):
+            if all(len(got[k]) >= want[k] for k in want if k[0] == world):
                 continue
             offset = WORLD_SEED_OFFSET[world] + rounds * (1 if world == "main" else 2)
             clutter_rng = np.random.default_rng((seed, offset))
@@ -113,8 +117,11 @@ def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: f
                     scene = cluttered if shortest_plan(cluttered) == plan else scene
                 text = scene_text(scene)
                 key = canonical_text(text)
-                bucket = (world, plan is not None and len(plan) == 1)
-                if plan is None or key in exclude or len(got[bucket]) >= want[bucket]:
+                if plan is None:
+                    continue
+                long = want[world, "long"] > 0 and len(plan) >= LONG_PLAN
+                bucket = (world, "one" if len(plan) == 1 else "long" if long else "multi")
+                if key in exclude or len(got[bucket]) >= want[bucket]:
                     continue
                 exclude.add(key)
                 got[bucket].append((text, plan))
