@@ -100,8 +100,8 @@ def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: f
     want = {}
     for world, count in (("kinds", n_kinds), ("goal", n - n_kinds - n_main), ("main", n_main)):
         one = round(count * one_step_share)
-        long = round((count - one) * long_share) if world == "main" else 0
-        want[world, "one"], want[world, "multi"], want[world, "long"] = one, count - one - long, long
+        n_long = round((count - one) * long_share) if world == "main" else 0
+        want[world, "one"], want[world, "multi"], want[world, "long"] = one, count - one - n_long, n_long
     got = {k: [] for k in want}
     rounds = 0
     while any(len(got[k]) < want[k] for k in want):
@@ -115,13 +115,15 @@ def labelled_scenes(n: int, seed: int, one_step_share: float, all_kinds_share: f
                 if world != "kinds" and clutter_share > 0 and clutter_rng.random() < clutter_share:
                     cluttered = with_clutter(scene, clutter_rng)
                     scene = cluttered if shortest_plan(cluttered) == plan else scene
-                text = scene_text(scene)
-                key = canonical_text(text)
                 if plan is None:
                     continue
                 long = want[world, "long"] > 0 and len(plan) >= LONG_PLAN
                 bucket = (world, "one" if len(plan) == 1 else "long" if long else "multi")
-                if key in exclude or len(got[bucket]) >= want[bucket]:
+                if len(got[bucket]) >= want[bucket]:
+                    continue
+                text = scene_text(scene)
+                key = canonical_text(text)
+                if key in exclude:
                     continue
                 exclude.add(key)
                 got[bucket].append((text, plan))
