@@ -302,14 +302,25 @@ def write_lora_adapter(path: str | Path, hp: HParams, spec: LoraSpec, lora_param
                        answer_format: str = "plan", scene_format: str = "text") -> Path:  # fmt: skip
     """Write a GGUF LoRA adapter that llama.cpp loads with `Llama(lora_path=...)`.
 
-    dtype "f16" halves the file; "f32" keeps the trained values exactly. `answer_format` and `scene_format`
+    dtype "f16" halves the file; "f32" keeps the trained values exactly; "q8_0" (llama.cpp's 8-bit blocks of 32,
+    which needs a rank that is a multiple of 32) halves f16 again. `answer_format` and `scene_format`
     are stored under `ANSWER_FORMAT_KEY` and `SCENE_FORMAT_KEY` (llama.cpp ignores keys it does not know).
     """
     import gguf
 
     from planner.models import ANSWER_FORMAT_KEY, SCENE_FORMAT_KEY
 
-    np_dtype = {"f16": np.float16, "f32": np.float32}[dtype]
+    if dtype not in ("f16", "f32", "q8_0"):
+        raise ValueError(f"adapter dtype must be f16, f32 or q8_0, got {dtype!r}")
+    if dtype == "q8_0" and spec.rank % 32:
+        raise ValueError(f"a q8_0 adapter needs a rank that is a multiple of 32 (lora_b's rows), got {spec.rank}")
+
+    def stored(array: np.ndarray) -> dict:
+        if dtype == "q8_0":
+            q8 = gguf.GGMLQuantizationType.Q8_0
+            return dict(tensor=gguf.quants.quantize(array.astype(np.float32), q8), raw_dtype=q8)
+        return dict(tensor=np.ascontiguousarray(array.astype(np.float16 if dtype == "f16" else np.float32)))
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -325,8 +336,8 @@ def write_lora_adapter(path: str | Path, hp: HParams, spec: LoraSpec, lora_param
         for n in range(spec.n_layers):
             name = f"blk.{start + n}.{LINEARS[target]}.weight"
             # numpy (rank, in) is ne = [in, rank]; numpy (out, rank) is ne = [rank, out]: what llama.cpp expects.
-            writer.add_tensor(f"{name}.lora_a", np.ascontiguousarray(a_all[n].astype(np_dtype)))
-            writer.add_tensor(f"{name}.lora_b", np.ascontiguousarray(b_all[n].astype(np_dtype)))
+            writer.add_tensor(f"{name}.lora_a", **stored(a_all[n]))
+            writer.add_tensor(f"{name}.lora_b", **stored(b_all[n]))
     writer.write_header_to_file()
     writer.write_kv_data_to_file()
     writer.write_tensors_to_file()
@@ -358,3 +369,32 @@ def read_lora_adapter(path: str | Path, hp: HParams) -> tuple[LoraSpec, dict]:
         s: {p: np.stack([by_target[s][i][p] for i in layers]) for p in ("a", "b")} for s in targets
     }
     return spec, params
+
+
+def merge_loras(loras: list[tuple[LoraSpec, dict]], weights: list[float], rank: int | None = None) -> tuple[LoraSpec, dict]:
+    """One LoRA whose update is sum_i weights[i] * (alpha_i / rank_i) B_i A_i over the given (spec, params) ("a LoRA soup").
+
+    Exact by default: the A's stacked and the B's side by side (scaled), rank the sum of the ranks; `rank` keeps only
+    that many singular directions of each summed update (SVD). Alpha is set to the rank, so llama.cpp's scale is 1.
+    The LoRAs must adapt the same linears of the same layers."""
+    if len(loras) != len(weights) or not loras:
+        raise ValueError(f"merge_loras needs one weight per LoRA, got {len(loras)} LoRAs and {len(weights)} weights")
+    first = loras[0][0]
+    for spec, _ in loras[1:]:
+        if (spec.targets, spec.n_layers) != (first.targets, first.n_layers):
+            raise ValueError(f"LoRAs adapt different layers: {first.targets} x {first.n_layers} and {spec.targets} x {spec.n_layers}")
+    total = sum(spec.rank for spec, _ in loras)
+    if rank is not None and not 1 <= rank <= total:
+        raise ValueError(f"merged rank must be between 1 and {total} (the ranks' sum), got {rank}")
+    out = {}
+    for target in first.targets:
+        a = np.concatenate([np.asarray(p[target]["a"], np.float32) for _, p in loras], axis=1)
+        b = np.concatenate([w * spec.alpha / spec.rank * np.asarray(p[target]["b"], np.float32)
+                            for w, (spec, p) in zip(weights, loras)], axis=2)  # fmt: skip
+        if rank is not None and rank < total:
+            u, s, vt = np.linalg.svd(b @ a, full_matrices=False)  # per layer: (N, out, in)
+            root = np.sqrt(s[:, :rank])
+            b, a = u[:, :, :rank] * root[:, None, :], root[:, :, None] * vt[:, :rank, :]
+        out[target] = {"a": a, "b": b}
+    r = total if rank is None else rank
+    return LoraSpec(rank=r, alpha=float(r), n_layers=first.n_layers, targets=first.targets), out

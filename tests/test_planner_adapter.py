@@ -209,3 +209,24 @@ def test_the_committed_adapter_plans_multi_step_scenes_by_itself():
         right[one_step] += ok and len(result.steps) == len(case.reference)
     assert scenes[False] >= 8  # the first 40 scenes hold multi-step ones to judge
     assert right[True] >= scenes[True] - 1 and right[False] >= scenes[False] - 1, (right, scenes)
+
+
+@pytest.mark.slow  # loads the embedded model and plans 15 scenes (~15 s)
+def test_the_committed_adapter_plans_every_paper_scene_by_itself():
+    """planner/README.md's paper-scene claim: with `present`, no repair and no fallback, the committed adapter's first
+    plan is valid on all 15 paper scenes and is the expected plan on each of the three multi-step ones (two locked doors
+    in the robot's room, one of them leading away from the goal; multi_6 needs two doors in a row)."""
+    embedded_model_or_skip()
+    from planner.decoding import DecodeConfig
+    from planner.llama import LlamaConfig, LlamaCppPlanner
+    from planner.paper import paper_scenes
+    from planner.scene_io import parse_scene
+    from planner.verify import verify
+
+    planner = LlamaCppPlanner(LlamaConfig(adapter="default", decoder="choices"))
+    planner = planner.with_decode(DecodeConfig(mode="grammar", grammar_steps="present", repairs=0))
+    for paper in paper_scenes():
+        result = planner.plan(paper.text)
+        assert result.path == "llm_first_try" and verify(result.steps, parse_scene(paper.text)).ok, (paper.id, result.steps)
+        if len(paper.expected) > 1:
+            assert tuple(result.steps) == tuple(paper.expected), (paper.id, result.steps)
