@@ -17,7 +17,8 @@ Layout notes (checked by tests/test_planner_gguf_model.py against llama.cpp's lo
 LoRA (`init_lora`, `write_lora_adapter`): per adapted linear, A (rank, in) and
 B (out, rank), B zero at init; the layer computes W x + (alpha / rank) B A x, which is
 llama.cpp's `build_lora_mm` at adapter scale 1. The adapter file stores A with
-ne = [in, rank] and B with ne = [rank, out], as llama.cpp's loader checks.
+ne = [in, rank] and B with ne = [rank, out], as llama.cpp's loader checks. `merge_loras` sums
+adapters' updates into one LoRA (train/merge_planner_adapters.py).
 """
 
 from __future__ import annotations
