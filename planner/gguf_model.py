@@ -299,6 +299,9 @@ def make_lora(hp: HParams, spec: LoraSpec, lora_params: dict) -> Lora:
     return Lora(params=lora_params, start=lora_start(hp, spec), scale=spec.alpha / spec.rank)
 
 
+ADAPTER_DTYPES = ("f16", "f32", "q8_0")  # how write_lora_adapter may store A and B
+
+
 def write_lora_adapter(path: str | Path, hp: HParams, spec: LoraSpec, lora_params: dict, dtype: str = "f16",
                        answer_format: str = "plan", scene_format: str = "text") -> Path:  # fmt: skip
     """Write a GGUF LoRA adapter that llama.cpp loads with `Llama(lora_path=...)`.
@@ -311,8 +314,8 @@ def write_lora_adapter(path: str | Path, hp: HParams, spec: LoraSpec, lora_param
 
     from planner.models import ANSWER_FORMAT_KEY, SCENE_FORMAT_KEY
 
-    if dtype not in ("f16", "f32", "q8_0"):
-        raise ValueError(f"adapter dtype must be f16, f32 or q8_0, got {dtype!r}")
+    if dtype not in ADAPTER_DTYPES:
+        raise ValueError(f"adapter dtype must be one of {', '.join(ADAPTER_DTYPES)}, got {dtype!r}")
     if dtype == "q8_0" and spec.rank % 32:
         raise ValueError(f"a q8_0 adapter needs a rank that is a multiple of 32 (lora_b's rows), got {spec.rank}")
 

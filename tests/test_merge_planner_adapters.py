@@ -99,7 +99,11 @@ def test_the_cli_names_bad_input_in_one_line_and_exits_2(tmp_path, embedded_hpar
     spec, params = random_lora(0, rank=2, alpha=4.0, n_layers=1, shape=(hp.n_head * hp.head_dim, hp.n_embd), targets=("q",))
     plain = gm.write_lora_adapter(tmp_path / "plain.gguf", hp, spec, params, scene_format="text")
     rooms = gm.write_lora_adapter(tmp_path / "rooms.gguf", hp, spec, params, scene_format="doors_by_room")
+    text = tmp_path / "notes.gguf"
+    text.write_text("not an adapter")
     cases = [([f"{plain}:0.5", f"{tmp_path / 'missing.gguf'}:0.5"], "does not exist"),
+             ([f"{plain}:0.5", f"{text}:0.5"], "not a GGUF file"),
+             ([f"{plain}:0.5", "none:0.5"], "must name an adapter file"),
              ([f"{plain}:0.5", f"{rooms}"], "FILE:WEIGHT"),
              ([f"{plain}:0.5", f"{rooms}:half"], "FILE:WEIGHT"),
              ([f"{plain}:1"], "at least two"),

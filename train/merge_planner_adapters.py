@@ -39,38 +39,37 @@ def merge_files(parts: list[tuple[Path, float]], out: Path, base: str | None = N
                 dtype: str = "f16") -> Path:
     """Read the adapters, merge them with `planner.gguf_model.merge_loras`, write `out`; returns its path."""
     from planner import gguf_model as gm
-    from planner.models import adapter_answer_format, adapter_scene_format, resolve_model
+    from planner.models import adapter_answer_format, adapter_scene_format, resolve_adapter, resolve_model
 
     if len(parts) < 2:
         raise ValueError(f"merging needs at least two adapters, got {len(parts)}")
-    for path, _ in parts:
-        if not path.is_file():
-            raise ValueError(f"adapter {path} does not exist")
-    hp = gm.read_hparams(gm.open_reader(resolve_model(base)))
-    formats = {(adapter_answer_format(p), adapter_scene_format(p)) for p, _ in parts}
+    model = resolve_model(base)
+    paths = [resolve_adapter(path, model) for path, _ in parts]  # a GGUF file, or "default": the committed one
+    if None in paths:
+        raise ValueError(f"every part must name an adapter file, got {[str(path) for path, _ in parts]}")
+    formats = {(adapter_answer_format(path), adapter_scene_format(path)) for path in paths}
     if len(formats) > 1:
         raise ValueError(f"the adapters were trained on different prompt formats (answer, scene): {sorted(formats)}")
-    loras = [gm.read_lora_adapter(path, hp) for path, _ in parts]
+    hp = gm.read_hparams(gm.open_reader(model))
+    loras = [gm.read_lora_adapter(path, hp) for path in paths]
     spec, params = gm.merge_loras(loras, [w for _, w in parts], rank=rank)
     answer_format, scene_format = formats.pop()
     return gm.write_lora_adapter(out, hp, spec, params, dtype=dtype, answer_format=answer_format, scene_format=scene_format)
 
-
 def main(argv=None) -> int:
+    from planner.gguf_model import ADAPTER_DTYPES
+
     p = argparse.ArgumentParser(prog="train/merge_planner_adapters.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("parts", nargs="+", metavar="FILE:WEIGHT", help="an adapter and its weight (two or more)")
+    p.add_argument("parts", nargs="+", metavar="FILE:WEIGHT", help="an adapter file (or 'default', the committed one) and its weight; two or more")
     p.add_argument("--out", required=True, help="the merged adapter to write (.gguf)")
     p.add_argument("--rank", type=int, default=None, help="truncate each merged update to this rank (default: exact)")
-    p.add_argument("--dtype", default="f16", choices=("f16", "f32", "q8_0"),
+    p.add_argument("--dtype", default="f16", choices=ADAPTER_DTYPES,
                    help="how the merged file stores A and B (default f16; q8_0 needs a rank that is a multiple of 32)")
     p.add_argument("--base", default=None, help="the base GGUF model the adapters were trained on (default: the embedded model)")
     args = p.parse_args(argv)
-    from planner.gguf_model import GGUFModelError
-    from planner.models import ModelError
-
     try:
         out = merge_files([parse_part(t) for t in args.parts], Path(args.out), base=args.base, rank=args.rank, dtype=args.dtype)
-    except (ValueError, OSError, ModelError, GGUFModelError) as e:
+    except (ValueError, OSError) as e:  # ModelError and GGUFModelError are ValueErrors
         print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
         return EXIT_USAGE
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
