@@ -8,7 +8,9 @@ the pool (call it between rollouts) so that training keeps seeing new layouts.
 
 A pool can also hold fixed start states after its fresh rows (`with_fixed_rows`): any world
 states, e.g. the subtask hand-overs of complex missions (train/plan_states.py). A reset then
-draws a fixed row with probability `fixed_prob`; `refresh_pool` never overwrites them.
+draws a fixed row with probability `fixed_prob`; `refresh_pool` never overwrites them. Fixed
+rows may bring the frames seen before them (`history`): a hand-over in the plan loop keeps the
+executor's frame stack, so an episode that starts there can start with those older frames.
 """
 
 from __future__ import annotations
@@ -35,6 +37,9 @@ class LayoutPool:
     states: EnvState
     obs: Observation
     cursor: jax.Array  # next row that `refresh_pool` overwrites
+    # the H frames before each row's first (image (P, H, 7, 7, 3), direction one-hot (P, H, 4), oldest first; zero
+    # frames where there were none, as on every fresh row); None: every episode starts with an empty stack
+    history: tuple[jax.Array, jax.Array] | None = None
     fresh: int | None = struct.field(pytree_node=False, default=None)
     fixed_prob: float = struct.field(pytree_node=False, default=0.0)
 
@@ -73,9 +78,12 @@ def refresh_pool(key: jax.Array, pool: LayoutPool, params: EnvParams, count: int
     )
 
 
-def with_fixed_rows(pool: LayoutPool, states: EnvState, obs: Observation, fixed_prob: float) -> LayoutPool:
+def with_fixed_rows(pool: LayoutPool, states: EnvState, obs: Observation, fixed_prob: float,
+                    history: tuple[jax.Array, jax.Array] | None = None) -> LayoutPool:
     """`pool` with fixed start states (leading axis F) appended after its fresh rows; a reset
-    draws one of them with probability `fixed_prob` (in (0, 1]), a fresh layout otherwise."""
+    draws one of them with probability `fixed_prob` (in (0, 1]), a fresh layout otherwise.
+    `history` (image (F, H, 7, 7, 3), direction one-hot (F, H, 4)): the frames before each fixed
+    row's first, which a reset puts into the frame stack (the fresh rows get zero frames)."""
     if pool.fresh is not None:
         raise ValueError("this pool already holds fixed rows")
     if not 0.0 < fixed_prob <= 1.0:
@@ -84,10 +92,17 @@ def with_fixed_rows(pool: LayoutPool, states: EnvState, obs: Observation, fixed_
     if count == 0:
         raise ValueError("no fixed start states given")
     cat = lambda a, b: jnp.concatenate([a, jnp.asarray(b, a.dtype)])  # noqa: E731
+    if history is not None:
+        image, direction = (jnp.asarray(h, jnp.uint8) for h in history)
+        if image.shape[:2] != direction.shape[:2] or image.shape[0] != count or image.shape[2:] != obs.image.shape[1:]:
+            raise ValueError(f"history of shapes {image.shape} and {direction.shape} does not fit {count} start states")
+        blank = lambda h: jnp.zeros((pool.size,) + h.shape[1:], h.dtype)  # noqa: E731
+        history = (jnp.concatenate([blank(image), image]), jnp.concatenate([blank(direction), direction]))
     return LayoutPool(
         states=jax.tree.map(cat, pool.states, states),
         obs=jax.tree.map(cat, pool.obs, obs),
         cursor=pool.cursor,
+        history=history,
         fresh=pool.size,
         fixed_prob=float(fixed_prob),
     )
@@ -200,16 +215,33 @@ class TrainState:
     obs: StackedObservation
 
 
+def _stack_from_row(pool: LayoutPool, row, obs: Observation, frames: int) -> StackedObservation:
+    """The stack at the first step of an episode from pool row `row`: `stack_first`, with the row's
+    history (its last `frames` - 1 frames; zero frames before those it has) as the older frames."""
+    stacked = stack_first(obs, frames)
+    if pool.history is None or frames == 1:
+        return stacked
+    image, direction = (h[row][-(frames - 1) :] for h in pool.history)
+    n = image.shape[0]  # the history may be shorter than the stack
+    return stacked.replace(image=stacked.image.at[frames - 1 - n : frames - 1].set(image),
+                           direction=stacked.direction.at[frames - 1 - n : frames - 1].set(direction))  # fmt: skip
+
+
 def train_reset(key: jax.Array, pool: LayoutPool, frames: int = N_FRAMES) -> TrainState:
-    state, obs = reset_from_pool(key, pool)
-    return TrainState(env=state, obs=stack_first(obs, frames))
+    row = _random_rows(key, pool)
+    state, obs = _pool_row(pool, row)
+    return TrainState(env=state, obs=_stack_from_row(pool, row, obs, frames))
 
 
 def _train_step_from_row(row, state: TrainState, action, params: EnvParams, pool: LayoutPool):
     env, obs, reward, terminated, truncated, info = _auto_reset_from_row(row, state.env, action, params, pool)
     ended = terminated | truncated
     final = stack_push(state.obs, info["final_obs"])
-    stacked = stack_push(state.obs, obs, restart=ended)
+    if pool.history is None:
+        stacked = stack_push(state.obs, obs, restart=ended)
+    else:
+        first = _stack_from_row(pool, row, obs, state.obs.frames)
+        stacked = jax.tree.map(lambda a, b: jnp.where(ended, a, b), first, stack_push(state.obs, obs))
     info = dict(info, final_obs=final)
     return TrainState(env=env, obs=stacked), stacked, reward, terminated, truncated, info
 
@@ -225,8 +257,9 @@ def train_step(key: jax.Array, state: TrainState, action, params: EnvParams, poo
 @partial(jax.jit, static_argnames=("num_envs", "frames"))
 def vec_train_reset(key: jax.Array, pool: LayoutPool, num_envs: int, frames: int = N_FRAMES) -> TrainState:
     """`num_envs` training envs started from random pool rows."""
-    states, obs = _pool_row(pool, _random_rows(key, pool, (num_envs,)))
-    return TrainState(env=states, obs=jax.vmap(lambda o: stack_first(o, frames))(obs))
+    rows = _random_rows(key, pool, (num_envs,))
+    states, obs = _pool_row(pool, rows)
+    return TrainState(env=states, obs=jax.vmap(lambda r, o: _stack_from_row(pool, r, o, frames))(rows, obs))
 
 
 @partial(jax.jit, static_argnames="params")

@@ -26,8 +26,8 @@ EPISODES = 12
 @pytest.fixture(scope="module")
 def starts(tmp_path_factory):
     """The hand-overs of 12 complex missions (symbolic planner + oracle), saved and loaded back."""
-    states, summary = ps.collect(EPISODES, seed=3, chunk=EPISODES, log=lambda *_: None)
-    path = ss.save(tmp_path_factory.mktemp("starts") / "starts.npz", states, summary)
+    states, summary, history = ps.collect(EPISODES, seed=3, chunk=EPISODES, log=lambda *_: None)
+    path = ss.save(tmp_path_factory.mktemp("starts") / "starts.npz", states, summary, history)
     return states, summary, path
 
 
@@ -127,7 +127,73 @@ def test_ppo_runner_starts_episodes_from_the_file(starts):
         ppo.PPOConfig(start_states=str(path), start_fraction=1.5)
 
 
+@pytest.mark.slow
+def test_ppo_runner_with_the_history_starts_with_it_and_does_not_checkpoint_it(starts, tmp_path):
+    from train.ppo_update import runner_state, with_runner_state
+
+    _, summary, path = starts
+    cfg = ppo.PPOConfig(task="toggle", num_envs=8, num_steps=4, num_minibatches=2, pool_size=8, pool_refresh=8,
+                        start_states=str(path), start_fraction=1.0, start_history=True)  # fmt: skip
+    fns = ppo.make_update(cfg)
+    runner = fns.init_runner(jax.random.key(0))
+    image, _ = runner.pool.history
+    assert image.shape == (8 + summary["starts"], ps.HISTORY, 7, 7, 3) and not np.asarray(image[:8]).any()
+    assert np.asarray(runner.env.obs.image[:, :-1]).any()  # some envs start after a hand-over, with older frames
+    saved = runner_state(runner)
+    assert saved["pool"]["history"] is None  # constant, from the file: a checkpoint does not carry ~100 MB of it
+    restored = fns.with_pool_history(with_runner_state(fns.abstract_runner(), saved))  # what --resume does
+    for got, want in zip(restored.pool.history, runner.pool.history):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    np.testing.assert_array_equal(np.asarray(restored.pool.states.grid), np.asarray(runner.pool.states.grid))
+    plain = ss.save(tmp_path / "plain.npz", *ss.load(path)[::2])
+    with pytest.raises(ss.StartStatesError, match="no frame history"):
+        ppo.make_update(cfg.replace(start_states=str(plain)))
+
+
 def test_collection_keys_differ_from_the_eval_keys():
     a = jax.random.key_data(ps.collection_keys(4, ev.EVAL_SEED))
     b = jax.random.key_data(ev.eval_keys("complex", 4))
     assert not jnp.any(jnp.all(a == b, axis=-1))
+
+
+@pytest.mark.slow
+def test_each_start_keeps_the_frames_the_loops_stack_held_before_it(starts, tmp_path):
+    """The history of a hand-over: zero frames before an episode's first subtask, and after a `done` (which changes
+    nothing in the world) the newest frame is the start's own view; a reset puts it under the stack's newest frame."""
+    states, _, path = starts
+    loaded, obs, _ = ss.load(path)
+    image, direction = ss.load_history(path)
+    assert image.shape == (len(loaded.step_count), ps.HISTORY, 7, 7, 3) and direction.shape == image.shape[:2] + (4,)
+    first = ~image.reshape(len(image), -1).any(axis=1)  # no frame before it: an episode's first subtask
+    assert first.sum() == EPISODES
+    np.testing.assert_array_equal(image[~first, -1], obs.image[~first])
+    np.testing.assert_array_equal(direction[~first, -1].argmax(-1), obs.direction[~first])
+    assert np.all(direction[~first, -1].sum(-1) == 1) and not direction[first].any()
+    # the pool resets into them, padded with zero frames where the stack is longer than the history
+    pool = W.with_fixed_rows(W.make_pool(jax.random.key(0), jaxgrid.EnvParams(), 8), loaded, obs, 1.0, (image, direction))
+    def rows_of(env):  # the file row each env started from (its world and place)
+        return [int(np.flatnonzero((np.asarray(loaded.grid) == g).all(axis=(1, 2, 3)) &
+                                   (np.asarray(loaded.agent_pos) == p).all(axis=1))[0])
+                for g, p in zip(np.asarray(env.env.grid), np.asarray(env.env.agent_pos))]  # fmt: skip
+
+    def assert_started_with_its_history(env, frames):
+        rows, kept = rows_of(env), min(frames - 1, ps.HISTORY)
+        want = np.zeros((64, frames - 1, 7, 7, 3), np.uint8)
+        want[:, frames - 1 - kept :] = image[rows, -kept:]
+        np.testing.assert_array_equal(np.asarray(env.obs.image[:, :-1]), want)
+        np.testing.assert_array_equal(np.asarray(env.obs.image[:, -1]), obs.image[rows])
+
+    for frames in (4, ps.HISTORY + 3):
+        env = W.vec_train_reset(jax.random.key(1), pool, 64, frames)
+        assert_started_with_its_history(env, frames)
+        # an episode that ends restarts the same way (the older frames from the new row, not the old episode)
+        stepped, *_ = W.vec_train_step(jax.random.key(2), env, jnp.full(64, DONE, jnp.int32), jaxgrid.params_for_task("complex"),
+                                       pool)  # fmt: skip
+        assert np.all(np.asarray(stepped.env.step_count) == 0)
+        assert_started_with_its_history(stepped, frames)
+    with pytest.raises(ValueError, match="does not fit"):
+        W.with_fixed_rows(W.make_pool(jax.random.key(0), jaxgrid.EnvParams(), 8), loaded, obs, 1.0, (image[1:], direction[1:]))
+    # a file without a history says so when a run asks for it
+    plain = ss.save(tmp_path / "plain.npz", loaded, {})
+    with pytest.raises(ss.StartStatesError, match="no frame history"):
+        ss.load_history(plain)

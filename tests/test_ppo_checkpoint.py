@@ -16,7 +16,7 @@ import pytest
 from train import checkpoint as ckpt
 from train import evaluate as ev
 from train import ppo
-from train.network import NetworkConfig, init_params, rescale_view, widen_frames
+from train.network import NetworkConfig, add_target_channel, init_params, rescale_view, widen_frames
 from train.update_loop import _init_params_from
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -228,3 +228,12 @@ def test_init_from_a_shorter_frame_stack_widens_it_and_nothing_else(tmp_path, st
     ckpt.save(tmp_path / "onehot" / "ckpt", 1, onehot, dict(network=NetworkConfig(frames=8, view_scale="colour-onehot").to_dict()), {})
     with pytest.raises(ckpt.CheckpointError, match="cannot be converted"):
         _init_params_from(tmp_path / "onehot", NetworkConfig(frames=8))
+    # a target channel added: a zero row per frame in the first convolution, after the widening
+    _, targeted = _init_params_from(tmp_path / "run", NetworkConfig(frames=8, target_channel=True))
+    assert_same_tree(targeted, add_target_channel(widen_frames(params, 4, 8), 8))
+    assert targeted["image"]["Conv2x2_0"]["kernel"].shape[2] == 8 * 4
+    ckpt.save(tmp_path / "targeted" / "ckpt", 1, targeted, dict(network=NetworkConfig(frames=8, target_channel=True).to_dict()), {})
+    with pytest.raises(ckpt.CheckpointError, match="differs from this run's$"):  # a channel is not taken away
+        _init_params_from(tmp_path / "targeted", NetworkConfig(frames=8))
+    with pytest.raises(ckpt.CheckpointError, match="target channel cannot be converted"):
+        _init_params_from(tmp_path / "targeted", NetworkConfig(frames=8, target_channel=True, view_scale="unit"))

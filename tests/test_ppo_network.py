@@ -454,3 +454,46 @@ def test_without_the_pool_the_view_keeps_its_resolution(obs6):
         x = jax.lax.conv_general_dilated(x, conv["kernel"], (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
         x = jax.nn.relu(x + conv["bias"])
     np.testing.assert_allclose(flat, np.asarray(x.reshape(6, -1)), rtol=1e-4, atol=1e-5)
+
+
+def test_the_target_channel_marks_the_missions_object_and_is_added_with_zero_weights(net, obs6):
+    from jaxgrid.constants import BALL, COLOURS, GOAL, KEY
+    from train.network import add_target_channel, mark_target
+
+    # a red ball beside a red key and a blue ball (one colour or one type away), the goal among them
+    objects = [("red ball", (3, 2)), ("red key", (4, 2)), ("blue ball", (2, 2)), ("goal", (4, 3))]
+    missions = ["go to red ball", "pick up red key", "go to goal", "toggle green box"]
+    states = [build_state(n_rooms=1, objects=objects, agent=((3, 4), 3), mission=m) for m in missions]
+    obs = jax.vmap(W.stack_first)(jax.jit(jax.vmap(jaxgrid.observe))(jax.tree.map(lambda *xs: np.stack(xs), *states)))
+    marked = np.asarray(mark_target(obs.image, obs.mission_id))
+    np.testing.assert_array_equal(marked[..., :3], obs.image)
+    newest = marked[:, -1]
+    for i, (kind, colour) in enumerate([(BALL, COLOURS.index("red")), (KEY, COLOURS.index("red")), (GOAL, None)]):
+        want = (newest[i, ..., 0] == kind) & (True if colour is None else newest[i, ..., 1] == colour)
+        assert want.sum() == 1, f"{missions[i]}: its object should be in view once"
+        np.testing.assert_array_equal(newest[i, ..., 3], want)
+    assert not newest[3, ..., 3].any()  # no green box in view
+
+    # added to a trained network, it acts as that network did; the channel's weights start at zero and get a gradient
+    model, params = net
+    target_model, fresh = init_params(jax.random.key(1), NetworkConfig(target_channel=True, mission_gru="scan"))
+    added = add_target_channel(params, 4)
+    chex.assert_trees_all_equal_shapes(added, fresh)
+    pi, value = jax.jit(lambda p, o: model.apply({"params": p}, o))(params, obs6)
+    pi_t, value_t = jax.jit(lambda p, o: target_model.apply({"params": p}, o))(added, obs6)
+    np.testing.assert_allclose(pi_t.logits, pi.logits, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(value_t, value, rtol=1e-5, atol=1e-5)
+    grads = jax.jit(jax.grad(lambda p: target_model.apply({"params": p}, obs6)[1].sum()))(added)
+    assert np.abs(grads["image"]["Conv2x2_0"]["kernel"][:, :, 3::4]).max() > 1e-4
+
+    # the first layer reads the mark at the type channel's largest code, 10 / 255
+    cfg = NetworkConfig(pool=False, target_channel=True, mission_gru="scan")
+    model, params = init_params(jax.random.key(2), cfg)
+    image = jax.jit(lambda p, o: model.apply({"params": p}, o.image, o.mission_id, method=lambda m, i, d: m.image(i, d)))
+    x = mark_target(obs6.image, obs6.mission_id).astype(jnp.float32) * jnp.array([1, 1, 1, 10]) / 255.0
+    x = jnp.transpose(x, (0, 2, 3, 1, 4)).reshape(6, 7, 7, -1)
+    for i in range(3):
+        conv = params["image"][f"Conv2x2_{i}"]
+        x = jax.lax.conv_general_dilated(x, conv["kernel"], (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        x = jax.nn.relu(x + conv["bias"])
+    np.testing.assert_allclose(np.asarray(image(params, obs6)), np.asarray(x.reshape(6, -1)), rtol=1e-4, atol=1e-5)

@@ -4,7 +4,8 @@
                                           -> conv 2x2 32 -> relu -> conv 2x2 64 -> relu -> (B, 64)
     direction (B, 4, 4) one-hot  --------> flatten (B, 16) -> linear 16 (no activation)
     (4 = `NetworkConfig.frames`, the paper's frame stack; a longer stack widens only the first conv
-    and the direction layer's inputs, and `widen_frames` starts one from a shorter stack's parameters)
+    and the direction layer's inputs, and `widen_frames` starts one from a shorter stack's parameters;
+    `NetworkConfig.target_channel` adds a channel per cell, 1 where the mission's object is: `mark_target`)
     mission_id (B,) -> row of the mission table (55, 128): embedding 32x32 + GRU 128 over the
                        32 tokens of every mission string, final hidden state
     concat [direction 16, image 64, mission 128] = 208 -> actor [64, 64] tanh -> 7 logits
@@ -35,8 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxgrid import MISSION_TOKENS, NUM_ACTIONS, NUM_MISSIONS
-from jaxgrid.constants import DOOR_LOCKED, NUM_COLOURS, OBJECT_NAMES
-from jaxgrid.missions import VOCAB_SIZE
+from jaxgrid.constants import DOOR_LOCKED, GOAL, NUM_COLOURS, OBJECT_NAMES
+from jaxgrid.missions import MISSION_TARGET_COLOUR, MISSION_TARGET_TYPE, VOCAB_SIZE
 from jaxgrid.wrappers import N_FRAMES, StackedObservation
 from train.cli import config_field
 from train.categorical import Categorical
@@ -61,6 +62,11 @@ _VIEW_CHANNEL_SCALE = {
 }
 
 
+# What the target channel's 1 reads as, per view scale: the type channel's largest code (10 / 255 under "pixel"), so
+# that a fine-tune which adds the channel moves the first layer no faster through it than through the type.
+_TARGET_SCALE = {"pixel": (len(OBJECT_NAMES) - 1) / 255, "unit": 1.0, "colour-onehot": 1.0}
+
+
 # How the mission GRU runs over the 55 missions; the same function either way. "forest" computes each shared prefix
 # once and unrolls the levels where missions branch (the fastest to run); "scan" runs every mission as its own
 # sequence, one scanned GRU step: its gradient compiles about 4.5x faster and runs about 1.5x slower
@@ -75,6 +81,17 @@ def encode_view(image: jax.Array, view_scale: str) -> jax.Array:
         return image
     colour = image[..., 1:2] == jnp.arange(NUM_COLOURS, dtype=image.dtype)
     return jnp.concatenate([image[..., :1], colour.astype(image.dtype), image[..., 2:]], axis=-1)
+
+
+def mark_target(image: jax.Array, mission_id: jax.Array) -> jax.Array:
+    """(B, F, 7, 7, C) -> (B, F, 7, 7, C + 1): a last channel that is 1 on the cells holding the mission's object
+    (its type and colour; any goal for "go to goal"), 0 elsewhere. A function of what the executor already sees
+    (the view and its mission), computed where the first layer can use it: the paper's network meets the mission
+    only after the convolutions, so it has to find the target by comparing codes it reads at 1/255 apart."""
+    kind = jnp.asarray(MISSION_TARGET_TYPE, image.dtype)[mission_id][:, None, None, None]
+    colour = jnp.asarray(MISSION_TARGET_COLOUR, image.dtype)[mission_id][:, None, None, None]
+    here = (image[..., 0] == kind) & ((image[..., 1] == colour) | (kind == GOAL))
+    return jnp.concatenate([image, here[..., None].astype(image.dtype)], axis=-1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +121,10 @@ class NetworkConfig:
                              "frame stack (train/recurrent_core.py); 0: none, the paper's. --init-from a network "
                              "without one adds it (`add_core`: zero weights into the heads, so it starts acting as "
                              "it did)")
+    target_channel: bool = config_field(False, "a channel per cell of every frame, 1 where the mission's object is "
+                                        "(`mark_target`): the mission read by the first layer, not only after the "
+                                        "convolutions. --init-from a network without one adds it with zero weights "
+                                        "(`add_target_channel`), so it starts acting as it did")
 
     def __post_init__(self):
         if self.frames < 1:
@@ -160,16 +181,23 @@ class ImageEncoder(nn.Module):
     features: tuple[int, int, int]
     pool: bool = True
     view_scale: str = "pixel"
+    target_channel: bool = False
 
     @nn.compact
-    def __call__(self, image: jax.Array) -> jax.Array:
+    def __call__(self, image: jax.Array, mission_id: jax.Array | None = None) -> jax.Array:
         frames = image.shape[1]
         image = encode_view(image, self.view_scale)
+        if self.target_channel:
+            image = mark_target(image, mission_id)
         if not jnp.issubdtype(image.dtype, jnp.integer):  # e.g. a float copy of the observation
             b, f, w, h, c = image.shape
             image = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(b, w, h, f * c)
         # the paper's one scale, or one per input channel (F x the encoding's channels, oldest frame first)
-        scale = 1.0 / 255.0 if self.view_scale == "pixel" else _VIEW_CHANNEL_SCALE[self.view_scale] * frames
+        scale = 1.0 / 255.0 if self.view_scale == "pixel" else _VIEW_CHANNEL_SCALE[self.view_scale]
+        if self.target_channel:
+            per_channel = (scale,) * 3 if self.view_scale == "pixel" else scale
+            scale = (*per_channel, _TARGET_SCALE[self.view_scale])
+        scale = scale * frames if isinstance(scale, tuple) else scale
         # relu and max commute: pooling first applies the relu to a quarter of the values
         x = Conv2x2(self.features[0], input_scale=scale, pool=self.pool)(image)
         if not self.pool:
@@ -242,7 +270,7 @@ class ActorCritic(nn.Module):
 
     def setup(self):
         cfg = self.config
-        self.image = ImageEncoder(cfg.conv_features, cfg.pool, cfg.view_scale)
+        self.image = ImageEncoder(cfg.conv_features, cfg.pool, cfg.view_scale, cfg.target_channel)
         self.direction = dense(cfg.direction_features)
         self.embed = nn.Embed(cfg.vocab_size, cfg.embed_dim, embedding_init=nn.initializers.normal(1.0))
         self.gru = MissionGRU(cfg.gru_features)
@@ -265,7 +293,7 @@ class ActorCritic(nn.Module):
 
     def _direction_image(self, obs: StackedObservation) -> tuple[jax.Array, jax.Array]:
         direction = self.direction(obs.direction.reshape(obs.direction.shape[0], -1).astype(jnp.float32))
-        return direction, self.image(obs.image)
+        return direction, self.image(obs.image, obs.mission_id)
 
     def features(self, obs: StackedObservation, table: jax.Array | None = None) -> jax.Array:
         """(B, 208) = [direction 16, image 64, mission 128], the heads' input, at the paper's sizes
@@ -387,6 +415,16 @@ def add_core(params, network: NetworkConfig, key: jax.Array):
         zeros = jnp.zeros((network.core, first["kernel"].shape[1]), first["kernel"].dtype)
         out[head] = dict(params[head], Dense_0=dict(first, kernel=jnp.concatenate([first["kernel"], zeros])))
     return out
+
+
+def add_target_channel(params, frames: int):
+    """Parameters for a network with a target channel that act exactly as `params` (the same network without one,
+    `frames` frames) do: a zero row for the channel in every frame of the first convolution."""
+    conv = params["image"]["Conv2x2_0"]["kernel"]  # (2, 2, frames * channels, out), frame-major
+    per_frame = conv.reshape(2, 2, frames, conv.shape[2] // frames, conv.shape[3])
+    zeros = jnp.zeros(per_frame.shape[:3] + (1, conv.shape[3]), conv.dtype)
+    conv = jnp.concatenate([per_frame, zeros], axis=3).reshape(2, 2, -1, conv.shape[3])
+    return dict(params, image=dict(params["image"], Conv2x2_0=dict(params["image"]["Conv2x2_0"], kernel=conv)))
 
 
 def rescale_view(params, from_scale: str, to_scale: str):

@@ -416,6 +416,8 @@ def config_from_args(args, pbt_flags, agent_flags) -> PBTConfig:
     if args.cfg__pool_size is not None and args.cfg__pool_refresh is None:
         base = base.replace(pool_size=args.cfg__pool_size, pool_refresh=min(base.pool_refresh, args.cfg__pool_size))
     agent = cli.config_from_flags(PPOConfig, args, agent_flags, base=base, total_steps=max(1, total // population))
+    if agent.start_history:  # a population's resume would need each agent's pool history put back (train/ppo.py does)
+        raise ValueError("--start-history is not supported by PBT (train/ppo.py and train/imitate.py have it)")
     return cli.config_from_flags(PBTConfig, args, pbt_flags, base=PBTConfig(agent))
 
 

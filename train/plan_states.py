@@ -47,8 +47,9 @@ TASK = "complex"
 @functools.lru_cache(maxsize=None)
 def _replay_fn(params: jaxgrid.EnvParams):
     """Jitted: (first states (E,), actions (E, T), missions (E, T)) -> (states (T, E) as each step
-    begins, hand-over mask (T, E)). The world is deterministic, so the logged actions reproduce
-    the episodes; -1 marks steps after an episode's end."""
+    begins, hand-over mask (T, E), the view (T, E, 7, 7, 3) and direction (T, E) as each step begins:
+    the frames the loop's frame stack holds). The world is deterministic, so the logged actions
+    reproduce the episodes; -1 marks steps after an episode's end."""
     step = jax.vmap(jaxgrid.step, in_axes=(None, 0, 0, None))
     set_mission = jax.vmap(jaxgrid.set_mission, in_axes=(0, 0, None))
 
@@ -60,12 +61,13 @@ def _replay_fn(params: jaxgrid.EnvParams):
             handover = live & (previous == DONE)  # the loop hands over a subtask at t=0 and after every `done`
             state = select_rows(handover, set_mission(state, jnp.maximum(mission, 0), params)[0], state)
             snapshot = state
+            view = jax.vmap(jaxgrid.observe, in_axes=(0, None))(state, params.see_through_walls)
             stepped = step(None, state, jnp.maximum(action, 0), params)[0]
-            return (select_rows(live, stepped, state), action), (snapshot, handover)
+            return (select_rows(live, stepped, state), action), (snapshot, handover, view.image, view.direction)
 
         first = jnp.full(actions.shape[0], DONE, jnp.int32)
-        _, (snapshots, handovers) = jax.lax.scan(body, (states, first), (actions.T, missions.T))
-        return snapshots, handovers
+        _, out = jax.lax.scan(body, (states, first), (actions.T, missions.T))
+        return out
 
     return jax.jit(run)
 
@@ -81,9 +83,25 @@ def collection_keys(episodes: int, seed: int) -> jax.Array:
     return jax.random.split(jax.random.fold_in(jax.random.key(seed), 0x51A7), episodes)
 
 
-def collect(episodes: int, seed: int = 0, chunk: int = 2000, log=print) -> tuple[jaxgrid.EnvState, dict]:
+HISTORY = 15  # frames kept before each start: what a 16-frame stack holds besides the newest
+
+
+def frames_before(images: np.ndarray, directions: np.ndarray, t: np.ndarray, e: np.ndarray, history: int = HISTORY):
+    """The `history` frames before step t[i] of episode e[i], oldest first, from the views (T, E, 7, 7, 3) and
+    directions (T, E) as each step began: (image (N, history, 7, 7, 3), direction one-hot (N, history, 4)) uint8,
+    zero frames before the episode's start (as the loop's stack has)."""
+    steps = t[:, None] - history + np.arange(history)  # (N, history)
+    valid = steps >= 0
+    image = np.where(valid[..., None, None, None], images[np.maximum(steps, 0), e[:, None]], 0).astype(np.uint8)
+    one_hot = np.eye(4, dtype=np.uint8)[directions[np.maximum(steps, 0), e[:, None]]]
+    return image, np.where(valid[..., None], one_hot, 0).astype(np.uint8)
+
+
+def collect(episodes: int, seed: int = 0, chunk: int = 2000, log=print) -> tuple[jaxgrid.EnvState, dict, tuple]:
     """Play `episodes` complex missions (symbolic planner + oracle executor) and return every
-    subtask hand-over as a fresh subtask start (EnvState with leading axis = starts) and a summary."""
+    subtask hand-over as a fresh subtask start (EnvState with leading axis = starts), a summary and
+    the frames the loop's stack held before each (`frames_before`; the oracle's, in place of a
+    learner's: the world, not the executor, decides most of what was in view)."""
     from planner.symbolic import SymbolicPlanner
     from planner.verify import verify
     from train.evaluate import eval_layouts
@@ -96,7 +114,7 @@ def collect(episodes: int, seed: int = 0, chunk: int = 2000, log=print) -> tuple
     replay_params = env_params.replace(hierarchical=True)
     keys = collection_keys(episodes, seed)
     oracle, planner = Executor("oracle", oracle_policy), SymbolicPlanner()
-    parts, rewards, start = [], [], time.perf_counter()
+    parts, histories, rewards, start = [], [], [], time.perf_counter()
     for lo in range(0, episodes, chunk):
         states, obs = eval_layouts(env_params, keys[lo : lo + chunk])
         logs, _ = run_hierarchical(oracle, planner, verify, env_params, (states, obs), jax.random.key(seed + lo))
@@ -106,10 +124,11 @@ def collect(episodes: int, seed: int = 0, chunk: int = 2000, log=print) -> tuple
         for i, episode in enumerate(logs):
             actions[i, : len(episode.actions)] = episode.actions
             missions[i, : len(episode.missions)] = episode.missions
-        snapshots, handovers = _replay_fn(replay_params)(states, jnp.asarray(actions), jnp.asarray(missions))
+        snapshots, handovers, images, directions = _replay_fn(replay_params)(states, jnp.asarray(actions), jnp.asarray(missions))
         t, e = np.nonzero(np.asarray(handovers))
         # gather the hand-over rows where the snapshots are; only those come to the host
         parts.append(jax.device_get(jax.tree.map(lambda a: a[t, e], snapshots)))
+        histories.append(frames_before(np.asarray(images), np.asarray(directions), t, e))
         rewards += [episode.reward for episode in logs]
         log(f"[plan_states] {lo + len(logs):,}/{episodes:,} episodes, {sum(len(p.step_count) for p in parts):,} "
             f"starts, {time.perf_counter() - start:.0f} s")  # fmt: skip
@@ -121,7 +140,8 @@ def collect(episodes: int, seed: int = 0, chunk: int = 2000, log=print) -> tuple
         oracle_success=float(np.mean(np.asarray(rewards) > 0)), oracle_mean_reward_x100=100 * float(np.mean(rewards)),
         collect_s=time.perf_counter() - start,
     )  # fmt: skip
-    return starts, summary
+    history = tuple(np.concatenate(h) for h in zip(*histories))
+    return starts, summary, history
 
 
 def main(argv=None) -> int:
@@ -133,11 +153,11 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="the summary as JSON")
     args = p.parse_args(argv)
     try:
-        starts, summary = collect(args.episodes, args.seed, args.chunk)
+        starts, summary, history = collect(args.episodes, args.seed, args.chunk)
     except ValueError as err:
         print(f"train/plan_states.py: error: {err}", file=sys.stderr)
         return 2
-    save(args.out, starts, summary)
+    save(args.out, starts, summary, history)
     print(f"{'kind':<12} {'starts':>8}")
     for name, count in summary["starts_by_kind"].items():
         print(f"{name:<12} {count:>8,}")

@@ -59,6 +59,9 @@ class PPOConfig:
         None, "also start episodes from the fixed states in this file (train/start_states.py)", metavar="FILE"
     )
     start_fraction: float = config_field(0.5, "share of the episodes that start from --start-states")
+    start_history: bool = config_field(False, "episodes from --start-states begin with the frames seen before them "
+                                       "(the file's history: the plan loop carries the executor's frame stack over a "
+                                       "hand-over); otherwise with an empty stack")
     network: NetworkConfig = config_field(NetworkConfig(), "the executor's layer sizes")
 
     def __post_init__(self):

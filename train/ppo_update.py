@@ -81,6 +81,7 @@ def runner_state(runner: Runner) -> dict:
     data: what a checkpoint's run_state holds, so that `--resume` continues bit for bit. Leaves
     that are not arrays (e.g. a runner of shardings) pass through unchanged."""
     fields = {f.name: getattr(runner, f.name) for f in dataclasses.fields(Runner) if f.name not in ("params", "opt_state")}
+    fields["pool"] = fields["pool"].replace(history=None)  # constant, from the start-state file: not saved
     key = runner.key
     if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)
@@ -90,7 +91,11 @@ def runner_state(runner: Runner) -> dict:
 def with_runner_state(runner: Runner, state: dict) -> Runner:
     """`runner` with the fields of a `runner_state` tree put back (`runner` gives the structure and
     the static fields, e.g. the pool's fixed rows; the key is rewrapped in the default PRNG impl)."""
-    fields = {name: serialization.from_state_dict(getattr(runner, name), value) for name, value in state.items()}
+    fields = {name: serialization.from_state_dict(getattr(runner, name), value) for name, value in state.items()
+              if name != "pool"}
+    pool = dict(state["pool"], history=None)  # (checkpoints from before the field have no entry)
+    fields["pool"] = serialization.from_state_dict(runner.pool.replace(history=None), pool).replace(
+        history=runner.pool.history)
     return runner.replace(**dict(fields, key=jax.random.wrap_key_data(state["key"])))
 
 
@@ -128,13 +133,15 @@ class UpdateSetup:
     tx: optax.GradientTransformation
     default_hp: Hyperparams
     mission_ids: np.ndarray  # the missions whose GRU embedding a gradient step computes
-    starts: tuple | None  # (states, observations) of the fixed start states, or None
+    starts: tuple | None  # (states, observations[, history]) of the fixed start states, or None
 
     @classmethod
     def build(cls, cfg: PPOConfig, mesh: Mesh | None) -> UpdateSetup:
         ids, starts = task_mission_ids(cfg.env_params()), None
         if cfg.start_states is not None:  # loaded once per compiled run; their missions join the table
             starts = start_states.load(cfg.start_states, cfg.env_params().see_through_walls)[:2]
+            if cfg.start_history:
+                starts = (*starts, start_states.load_history(cfg.start_states))
             ids = np.union1d(ids, np.unique(starts[0].mission_id)).astype(np.int32)
         model = ActorCritic(cfg.network)
         return cls(cfg, mesh, model, make_optimizer(cfg), Hyperparams.from_config(cfg), ids, starts)
@@ -368,7 +375,7 @@ class PPOFunctions:
         shapes = jax.eval_shape(lambda k: W.make_pool(k, s.env_params, cfg.pool_size), k_run)
         pool = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
         if s.starts is not None:
-            pool = W.with_fixed_rows(pool, *s.starts, cfg.start_fraction)
+            pool = W.with_fixed_rows(pool, *s.starts[:2], cfg.start_fraction, *s.starts[2:])
         if self.mesh is not None:
             pool, k_run = distributed.put((pool, k_run), NamedSharding(self.mesh, P()))
         for _ in range(-(-cfg.pool_size // cfg.pool_refresh)):
@@ -386,6 +393,21 @@ class PPOFunctions:
             recent_count=jnp.int32(0), update=jnp.int32(update),
             memory=jnp.zeros((n, cfg.network.core), jnp.float32) if cfg.network.core else (),
         )  # fmt: skip
+
+    def pool_history(self):
+        """The pool's `history` (zero frames on the fresh rows, the file's on the fixed ones), or None: constant, so
+        checkpoints leave it out and a resumed runner gets it back from here (`with_pool_history`)."""
+        s = self.setup
+        if s.starts is None or len(s.starts) < 3:
+            return None
+        shapes = jax.eval_shape(lambda k: W.make_pool(k, s.env_params, self.cfg.pool_size), jax.random.key(0))
+        empty = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        history = W.with_fixed_rows(empty, *s.starts[:2], self.cfg.start_fraction, s.starts[2]).history
+        return history if self.mesh is None else distributed.put(history, NamedSharding(self.mesh, P()))
+
+    def with_pool_history(self, runner: Runner) -> Runner:
+        """`runner` (restored from a checkpoint) with its pool's constant history put back."""
+        return runner.replace(pool=runner.pool.replace(history=self.pool_history()))
 
     def abstract_runner(self) -> Runner:
         """The runner as ShapeDtypeStructs (traced, no layouts generated): the structure a

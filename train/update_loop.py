@@ -26,7 +26,7 @@ import numpy as np
 
 from train import checkpoint as ckpt
 from train import cli, distributed
-from train.network import NetworkConfig, add_core, init_params, rescale_view, widen_frames
+from train.network import NetworkConfig, add_core, add_target_channel, init_params, rescale_view, widen_frames
 from train.ppo_config import HYPER_FIELDS, PPOConfig, read_hparams
 from train.ppo_update import PPOFunctions, Runner, make_mesh, runner_state, with_runner_state
 from train.run_folder import EXIT_DIVERGED, EXIT_USAGE, HostLoop, RunFolder, TrainingDiverged
@@ -105,6 +105,7 @@ def _resume(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, log) -> tuple[
     folder.cut_csv("curve.csv", "env_steps", int(restored.meta["env_steps"]))
     if restored.run_state is not None:
         runner = with_runner_state(template, restored.run_state).replace(params=restored.params, opt_state=restored.opt_state)
+        runner = fns.with_pool_history(runner)
     else:
         log(f"[{cfg.task}] {restored.path} holds no run state (saved before exact resume): the envs restart on fresh layouts")
         key = jax.random.wrap_key_data(jnp.asarray(restored.meta["key"], jnp.uint32))
@@ -118,7 +119,8 @@ def _init_params_from(path, network: NetworkConfig, key: jax.Array | None = None
     """(checkpoint, parameters) of `--init-from`: its network must be this run's, or this run's with a
     shorter frame stack (widened with zero weights on the added frames), another `view_scale` (its first
     kernel rescaled), another `mission_gru` (the same parameters) or no recurrent core (one added, with
-    zero weights into the heads): either way it starts acting as it did."""
+    zero weights into the heads) or no target channel (one added, with zero weights): either way it starts acting
+    as it did."""
     peek = ckpt.load(path)
     try:
         source_network = NetworkConfig.from_dict(peek.config["network"])
@@ -126,9 +128,11 @@ def _init_params_from(path, network: NetworkConfig, key: jax.Array | None = None
         raise ckpt.CheckpointError(f"--init-from {peek.path}: unreadable network config ({e})") from None
     narrower = source_network.frames > network.frames
     adds_core = network.core and not source_network.core
+    adds_target = network.target_channel and not source_network.target_channel
     if narrower or dataclasses.replace(
         source_network, frames=network.frames, view_scale=network.view_scale, mission_gru=network.mission_gru,
-        core=network.core if adds_core else source_network.core,
+        core=network.core if adds_core else source_network.core, target_channel=network.target_channel or
+        source_network.target_channel,
     ) != network:  # fmt: skip
         why = f" (frames {source_network.frames}, this run {network.frames}: a stack can only be widened)" if narrower else ""
         raise ckpt.CheckpointError(f"--init-from {peek.path}: its network config differs from this run's{why}")
@@ -138,9 +142,12 @@ def _init_params_from(path, network: NetworkConfig, key: jax.Array | None = None
     if adds_core:
         params = add_core(params, network, jax.random.key(0) if key is None else key)
     try:
-        return source, rescale_view(params, source_network.view_scale, network.view_scale)
+        if source_network.target_channel and source_network.view_scale != network.view_scale:
+            raise ValueError("a network with a target channel cannot be converted to another view scale")
+        params = rescale_view(params, source_network.view_scale, network.view_scale)
     except ValueError as e:  # e.g. from colour-onehot, which has no exact conversion
         raise ckpt.CheckpointError(f"--init-from {peek.path}: {e}") from None
+    return source, add_target_channel(params, network.frames) if adds_target else params
 
 
 def _start(cfg: PPOConfig, fns: PPOFunctions, folder: RunFolder, resume: bool, init_from, log):
