@@ -29,9 +29,12 @@ missions (train/plan_states.py); `plan_tuned_f16` is it with a 16-frame stack (a
 on subtask worlds and hand-overs alike, `unpooled_f16` a network without the first layer's pool
 (`NetworkConfig.pool`), 16 frames, from oracle imitation and the same fine-tuning, `unpooled_f16_pickup2x` it after
 8M more steps with pickup worlds drawn twice as often, `unpooled_f16_core128` that with a recurrent core
-(`NetworkConfig.core`, its memory carried over the hand-overs) and 6M more steps. The default rows are the paper's
+(`NetworkConfig.core`, its memory carried over the hand-overs) and 6M more steps, `unpooled_f16_core128_target` that
+with a target channel (`NetworkConfig.target_channel`) and 12M more steps, the last 6M from hand-overs that keep the
+frames before them (`--start-history`). The default rows are the paper's
 table and its ceilings, plus ours: {verified, symbolic} x {all, distilled, moe, plan_tuned, plan_tuned_f16,
-generalist_f8, generalist_f16, unpooled_f16, unpooled_f16_pickup2x, unpooled_f16_core128, oracle}, and complex and complex_unpooled_f16
+generalist_f8, generalist_f16, unpooled_f16, unpooled_f16_pickup2x, unpooled_f16_core128, unpooled_f16_core128_target,
+oracle}, and complex and complex_unpooled_f16
 end to end (`complex_unpooled_f16` is unpooled_f16's recipe with complex missions in place of subtasks: the fair
 baseline).
 
@@ -82,7 +85,8 @@ from train.hierarchy import LoopConfig, run_hierarchical  # noqa: E402
 PLANNERS = ("free", "grammar", "verified", "symbolic")
 LLM_MODES = ("free", "grammar", "verified")
 CHECKPOINTS = ("all", "distilled", "moe", "plan_tuned", "plan_tuned_f16", "generalist_f8", "generalist_f16", "unpooled_f16",
-               "unpooled_f16_pickup2x", "unpooled_f16_core128", "complex", "complex_unpooled_f16")
+               "unpooled_f16_pickup2x", "unpooled_f16_core128", "unpooled_f16_core128_target", "complex",
+               "complex_unpooled_f16")
 EXECUTORS = (*CHECKPOINTS, *EXPERTS)
 CHECKPOINT_DEFAULTS = {name: f"checkpoints/{name}" for name in CHECKPOINTS}
 DEFAULT_PLANNERS = "verified,symbolic"

@@ -81,7 +81,8 @@ def runner_state(runner: Runner) -> dict:
     data: what a checkpoint's run_state holds, so that `--resume` continues bit for bit. Leaves
     that are not arrays (e.g. a runner of shardings) pass through unchanged."""
     fields = {f.name: getattr(runner, f.name) for f in dataclasses.fields(Runner) if f.name not in ("params", "opt_state")}
-    fields["pool"] = fields["pool"].replace(history=None)  # constant, from the start-state file: not saved
+    if isinstance(fields["pool"], W.LayoutPool):  # its history is constant, from the start-state file: not saved
+        fields["pool"] = fields["pool"].replace(history=None)
     key = runner.key
     if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)
@@ -91,11 +92,13 @@ def runner_state(runner: Runner) -> dict:
 def with_runner_state(runner: Runner, state: dict) -> Runner:
     """`runner` with the fields of a `runner_state` tree put back (`runner` gives the structure and
     the static fields, e.g. the pool's fixed rows; the key is rewrapped in the default PRNG impl)."""
+    layouts = isinstance(runner.pool, W.LayoutPool)
     fields = {name: serialization.from_state_dict(getattr(runner, name), value) for name, value in state.items()
-              if name != "pool"}
-    pool = dict(state["pool"], history=None)  # (checkpoints from before the field have no entry)
-    fields["pool"] = serialization.from_state_dict(runner.pool.replace(history=None), pool).replace(
-        history=runner.pool.history)
+              if not (layouts and name == "pool")}
+    if layouts:  # the pool's history was left out (`runner_state`); runner's is kept
+        pool = dict(state["pool"], history=None)  # (checkpoints from before the field have no entry)
+        fields["pool"] = serialization.from_state_dict(runner.pool.replace(history=None), pool).replace(
+            history=runner.pool.history)
     return runner.replace(**dict(fields, key=jax.random.wrap_key_data(state["key"])))
 
 
