@@ -30,8 +30,8 @@ on subtask worlds and hand-overs alike, `unpooled_f16` a network without the fir
 (`NetworkConfig.pool`), 16 frames, from oracle imitation and the same fine-tuning, `unpooled_f16_pickup2x` it after
 8M more steps with pickup worlds drawn twice as often, `unpooled_f16_core128` that with a recurrent core
 (`NetworkConfig.core`, its memory carried over the hand-overs) and 6M more steps, `unpooled_f16_core128_target` that
-with a target channel (`NetworkConfig.target_channel`) and 12M more steps, the last 6M from hand-overs that keep the
-frames before them (`--start-history`). The default rows are the paper's
+with a target channel (`NetworkConfig.target_channel`) and 13.9M more steps, the last 7.9M from hand-overs that keep
+the frames before them (`--start-history`). The default rows are the paper's
 table and its ceilings, plus ours: {verified, symbolic} x {all, distilled, moe, plan_tuned, plan_tuned_f16,
 generalist_f8, generalist_f16, unpooled_f16, unpooled_f16_pickup2x, unpooled_f16_core128, unpooled_f16_core128_target,
 oracle}, and complex and complex_unpooled_f16

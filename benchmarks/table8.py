@@ -57,8 +57,8 @@ MODELS = {
     "unpooled_f16": ("No first-layer pool, 16 frames: oracle imitation + PPO on subtasks and hand-overs (ours)", "all", {}),
     "unpooled_f16_pickup2x": ("unpooled_f16 + 8M PPO steps, pickup worlds drawn twice as often (ours)", "all", {}),
     "unpooled_f16_core128": ("unpooled_f16_pickup2x + a recurrent core (GRU 128 over time), 6M PPO steps (ours)", "all", {}),
-    "unpooled_f16_core128_target": ("unpooled_f16_core128 + a target channel, 12M PPO steps, hand-overs with their frames (ours)",
-                                    "all", {}),
+    "unpooled_f16_core128_target": ("unpooled_f16_core128 + a target channel, 13.9M PPO steps, hand-overs with their frames "
+                                    "(ours)", "all", {}),
     # end to end: trained on the complex mission itself, scored on it alone (the paper's "No LM" row of Table 10)
     "complex": ("End-to-end PPO on complex missions (ft from All)", "complex", dict(complex=43)),
     "complex_unpooled_f16": ("unpooled_f16's recipe on complex missions, end to end (ours)", "complex", {}),
