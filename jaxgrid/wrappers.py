@@ -93,11 +93,10 @@ def with_fixed_rows(pool: LayoutPool, states: EnvState, obs: Observation, fixed_
         raise ValueError("no fixed start states given")
     cat = lambda a, b: jnp.concatenate([a, jnp.asarray(b, a.dtype)])  # noqa: E731
     if history is not None:
-        image, direction = (jnp.asarray(h, jnp.uint8) for h in history)
+        image, direction = history
         if image.shape[:2] != direction.shape[:2] or image.shape[0] != count or image.shape[2:] != obs.image.shape[1:]:
             raise ValueError(f"history of shapes {image.shape} and {direction.shape} does not fit {count} start states")
-        blank = lambda h: jnp.zeros((pool.size,) + h.shape[1:], h.dtype)  # noqa: E731
-        history = (jnp.concatenate([blank(image), image]), jnp.concatenate([blank(direction), direction]))
+        history = pool_history(pool.size, history)
     return LayoutPool(
         states=jax.tree.map(cat, pool.states, states),
         obs=jax.tree.map(cat, pool.obs, obs),
@@ -106,6 +105,13 @@ def with_fixed_rows(pool: LayoutPool, states: EnvState, obs: Observation, fixed_
         fresh=pool.size,
         fixed_prob=float(fixed_prob),
     )
+
+
+def pool_history(fresh_rows: int, history: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, jax.Array]:
+    """A pool's `history` for `fresh_rows` fresh rows followed by fixed rows with `history` (image, direction):
+    zero frames on the fresh rows."""
+    return tuple(jnp.concatenate([jnp.zeros((fresh_rows,) + h.shape[1:], jnp.uint8), jnp.asarray(h, jnp.uint8)])
+                 for h in history)  # fmt: skip
 
 
 def _pool_row(pool: LayoutPool, row) -> tuple[EnvState, Observation]:

@@ -193,11 +193,11 @@ class ImageEncoder(nn.Module):
             b, f, w, h, c = image.shape
             image = jnp.transpose(image, (0, 2, 3, 1, 4)).reshape(b, w, h, f * c)
         # the paper's one scale, or one per input channel (F x the encoding's channels, oldest frame first)
-        scale = 1.0 / 255.0 if self.view_scale == "pixel" else _VIEW_CHANNEL_SCALE[self.view_scale]
-        if self.target_channel:
-            per_channel = (scale,) * 3 if self.view_scale == "pixel" else scale
-            scale = (*per_channel, _TARGET_SCALE[self.view_scale])
-        scale = scale * frames if isinstance(scale, tuple) else scale
+        if self.view_scale == "pixel" and not self.target_channel:
+            scale = 1.0 / 255.0
+        else:
+            mark = (_TARGET_SCALE[self.view_scale],) if self.target_channel else ()
+            scale = (*_VIEW_CHANNEL_SCALE[self.view_scale], *mark) * frames
         # relu and max commute: pooling first applies the relu to a quarter of the values
         x = Conv2x2(self.features[0], input_scale=scale, pool=self.pool)(image)
         if not self.pool:

@@ -400,12 +400,10 @@ class PPOFunctions:
     def pool_history(self):
         """The pool's `history` (zero frames on the fresh rows, the file's on the fixed ones), or None: constant, so
         checkpoints leave it out and a resumed runner gets it back from here (`with_pool_history`)."""
-        s = self.setup
-        if s.starts is None or len(s.starts) < 3:
+        starts = self.setup.starts
+        if starts is None or len(starts) < 3:
             return None
-        shapes = jax.eval_shape(lambda k: W.make_pool(k, s.env_params, self.cfg.pool_size), jax.random.key(0))
-        empty = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-        history = W.with_fixed_rows(empty, *s.starts[:2], self.cfg.start_fraction, s.starts[2]).history
+        history = W.pool_history(self.cfg.pool_size, starts[2])
         return history if self.mesh is None else distributed.put(history, NamedSharding(self.mesh, P()))
 
     def with_pool_history(self, runner: Runner) -> Runner:
